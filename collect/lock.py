@@ -1,0 +1,209 @@
+"""A single-writer lock for a demo store: a lock file with the holder's PID and hostname.
+
+The lock file sits beside the store (``demos_A`` -> ``demos_A.lock``), not inside it, so plain
+zarr readers never trip over it and copying a store never copies a lock.
+
+Exclusion comes from ``flock`` on the lock file, which the kernel drops when the holder dies (even
+by SIGKILL), so a lock left behind by a dead writer is recognised as stale and taken over. The
+file's content (pid, host, process start time, command line) is for the error message, and a
+second line of defence where ``flock`` is not enforced: a holder on this host whose process is
+still running (same pid *and* same start time) is never taken over, and neither is one on another
+host, which we cannot check (pass ``break_lock=True`` once you know it is dead).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import logging
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from collect.schema import StoreLockedError
+
+log = logging.getLogger(__name__)
+
+LOCK_SUFFIX = ".lock"
+
+
+def lock_path(store_path: str | os.PathLike[str]) -> Path:
+    """Where the writer lock of a store lives: ``<store>.lock`` next to it."""
+    p = Path(store_path)
+    return p.with_name(p.name + LOCK_SUFFIX)
+
+
+def _proc_start_time(pid: int) -> str | None:
+    """The kernel's start time of ``pid`` (clock ticks since boot), or None if unknown."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    # Field 22; the command name (field 2) may contain spaces, so split after its ')'.
+    fields = stat[stat.rfind(")") + 2 :].split()
+    return fields[19] if len(fields) > 19 else None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid exists on this host."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _holder_alive(holder: dict[str, Any]) -> bool:
+    pid = int(holder.get("pid", -1))
+    if not pid_alive(pid):
+        return False
+    started = holder.get("proc_start")
+    now = _proc_start_time(pid)
+    return started is None or now is None or started == now  # same start time = same process
+
+
+def describe(holder: dict[str, Any]) -> str:
+    """'pid 123 on host since 2024-..' for messages."""
+    when = holder.get("since")
+    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(when)) if when else "?"
+    return f"pid {holder.get('pid', '?')} on {holder.get('host', '?')} since {since}"
+
+
+class WriterLock:
+    """Exclusive writer lock on ``<store>.lock``. Use `acquire` / `release`."""
+
+    def __init__(self, store_path: Path, *, break_lock: bool = False) -> None:
+        self.store = Path(store_path)
+        self.path = lock_path(store_path)
+        self.break_lock = break_lock
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> None:
+        """Take the lock or raise `StoreLockedError` saying who holds it."""
+        for _ in range(10):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                holder = _read(fd)
+                os.close(fd)
+                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise StoreLockedError(self._locked_message(holder)) from None
+                raise
+            # The file may have been unlinked by a releasing holder between open and flock.
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            previous = _read(fd)
+            if previous:
+                self._check_stale(fd, previous)
+            self._write(fd)
+            self._fd = fd
+            log.debug("acquired %s", self.path)
+            return
+        raise StoreLockedError(f"could not acquire {self.path}: it keeps changing under us")
+
+    def _check_stale(self, fd: int, previous: dict[str, Any]) -> None:
+        """Called holding the flock on a lock file that still names a previous holder."""
+        same_host = previous.get("host") == socket.gethostname()
+        if previous.get("pid") == os.getpid() and same_host:
+            reason = "our own process"  # an earlier writer in this process that never closed
+        elif same_host and _holder_alive(previous):
+            if not self.break_lock:
+                os.close(fd)
+                raise StoreLockedError(
+                    self._locked_message(previous)
+                    + " (its process is running although the file lock is free: is this a"
+                    " network file system without flock?)"
+                )
+            reason = "break_lock=True"
+        elif not same_host:
+            if not self.break_lock:
+                os.close(fd)
+                raise StoreLockedError(
+                    self._locked_message(previous)
+                    + f" (another host: cannot check whether it is alive; if it is not, delete"
+                    f" {self.path} or pass break_lock=True)"
+                )
+            reason = "break_lock=True"
+        else:
+            reason = f"pid {previous.get('pid')} is not running"
+        log.warning("taking over stale lock %s of %s: %s", self.path, describe(previous), reason)
+
+    def _locked_message(self, holder: dict[str, Any]) -> str:
+        who = describe(holder) if holder else "another process"
+        return (
+            f"demo store {self.store} is already open for writing by {who}"
+            f" (lock file {self.path}); close that writer first"
+        )
+
+    def _write(self, fd: int) -> None:
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "proc_start": _proc_start_time(os.getpid()),
+            "since": time.time(),
+            "argv": sys.argv,
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        os.fsync(fd)
+
+    def release(self) -> None:
+        """Remove the lock file and drop the lock. Safe to call twice."""
+        if self._fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        os.close(self._fd)
+        self._fd = None
+        log.debug("released %s", self.path)
+
+
+def read_holder(store_path: Path) -> dict[str, Any] | None:
+    """Who holds (or last held) the store's lock, and whether they still hold it.
+
+    Returns None when there is no lock file, else the file's content plus ``held: bool``.
+    """
+    path = lock_path(store_path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return None
+    try:
+        holder = _read(fd)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            held = False
+        except OSError:
+            held = True
+        return {**holder, "held": held}
+    finally:
+        os.close(fd)
+
+
+def _read(fd: int) -> dict[str, Any]:
+    try:
+        text = os.pread(fd, 65536, 0).decode(errors="replace")
+        data = json.loads(text) if text.strip() else {}
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}

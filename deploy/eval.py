@@ -1,0 +1,149 @@
+"""Evaluate a policy over many independent trials in the simulator, using all cores."""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .coarse import CoarseConfig, CoarsePolicy
+from .sim_backend import SimSession
+from .trial import TrialResult, run_trial, summarize
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation run: ``trials`` trials, trial i on seed ``seed + i``."""
+
+    policy: str = "uncal"  # "uncal" | "ivs" | "cal"
+    instrument: str = "A"  # shipped profile name or TOML path
+    trials: int = 10
+    seed: int = 0
+    workers: int = 0  # 0 = all cores
+    model: str | None = None  # ONNX ensemble (ivs)
+    ensemble_size: int | None = None  # use the first K members (ivs)
+    calibration: str | None = None  # ONNX calibration model (cal)
+    probe_tip_error: bool = True  # record true tip error at the end of each approach (sim only)
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    extra: dict = field(default_factory=dict)  # policy-specific overrides
+
+
+def _make_corrector(cfg: EvalConfig, session: SimSession) -> Callable | None:
+    if cfg.policy == "ivs":
+        from .ivs import make_ivs_corrector  # onnxruntime only when needed
+
+        return make_ivs_corrector(cfg, session)
+    return None
+
+
+def _compensator(cfg: EvalConfig, session: SimSession):
+    if cfg.policy == "cal":
+        from .cal import make_compensator
+
+        return make_compensator(cfg, session)
+    return None
+
+
+def run_one_trial(cfg: EvalConfig, seed: int) -> tuple[TrialResult, list[dict]]:
+    """One trial in a fresh world. Returns the trial and the tip-error probes."""
+    session = SimSession.make(cfg.instrument, seed, render=cfg.policy == "ivs")
+    coarse = CoarsePolicy(session.robot, session.clock, cfg.coarse, _compensator(cfg, session))
+    inner = _make_corrector(cfg, session)
+    probes: list[dict] = []
+    judge = session.world.judge
+
+    def corrector(kind: str, peg: int, peg_xy: np.ndarray):
+        if cfg.probe_tip_error:
+            probes.append({"kind": kind, "error_mm": judge.tip_error().tolist(),
+                           "cmd": [session.robot.commanded_pose().x,
+                                   session.robot.commanded_pose().y]})
+        return inner(kind, peg, peg_xy) if inner else None
+
+    trial = run_trial(coarse, session.clock, session.perceive, session.referee, seed, corrector)
+    return trial, probes
+
+
+def _worker(args: tuple[EvalConfig, int]) -> tuple[TrialResult, list[dict]]:
+    cfg, seed = args
+    return run_one_trial(cfg, seed)
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialResult]]:
+    """Run ``cfg.trials`` trials (in parallel) and summarise them."""
+    t0 = time.perf_counter()
+    seeds = [cfg.seed + i for i in range(cfg.trials)]
+    workers = cfg.workers or min(os.cpu_count() or 1, cfg.trials)
+    results: list[tuple[TrialResult, list[dict]]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.trials, desc=f"{cfg.policy}@{Path(cfg.instrument).stem}", unit="trial")
+    if workers <= 1:
+        for s in seeds:
+            results.append(run_one_trial(cfg, s))
+            if bar:
+                bar.update()
+    else:
+        ctx = mp.get_context("spawn" if cfg.policy == "ivs" else "fork")
+        with ctx.Pool(workers) as pool:
+            for r in pool.imap(_worker, [(cfg, s) for s in seeds]):
+                results.append(r)
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    trials = [r[0] for r in results]
+    summary = summarize(cfg.policy, Path(cfg.instrument).stem, cfg.seed, trials,
+                        time.perf_counter() - t0)
+    probes = [p for r in results for p in r[1]]
+    if probes:
+        summary["tip_error"] = tip_error_stats(probes)
+    summary.update(correction_stats(trials))
+    return summary, trials
+
+
+def tip_error_stats(probes: list[dict]) -> dict:
+    """True tip error at the end of approach: mean, p95, max (mm), per subtask and overall."""
+    out = {}
+    for kind in ("pick", "place", "all"):
+        e = np.array([np.hypot(*p["error_mm"]) for p in probes if kind in ("all", p["kind"])])
+        if len(e):
+            out[kind] = {"n": int(len(e)), "mean_mm": float(e.mean()),
+                         "p95_mm": float(np.percentile(e, 95)), "max_mm": float(e.max())}
+    return out
+
+
+def correction_stats(trials: list[TrialResult]) -> dict:
+    """Per subtask: mean corrective updates, time, distance and number of timeouts."""
+    out: dict = {}
+    for kind in ("pick", "place"):
+        cs = [s.correction for t in trials for tr in t.transfers for s in tr.subtasks
+              if s.kind == kind and s.correction]
+        if not cs:
+            continue
+        out[kind] = {
+            "corrections": len(cs),
+            "mean_updates": float(np.mean([c["updates"] for c in cs])),
+            "mean_correction_time_s": float(np.mean([c["time_s"] for c in cs])),
+            "mean_correction_distance_mm": float(np.mean([c["distance_mm"] for c in cs])),
+            "correction_timeouts": int(sum(c["status"] == "timeout" for c in cs)),
+        }
+    return out
+
+
+def write_json(summary: dict, path: str | Path) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True))
+    os.replace(tmp, p)

@@ -1,0 +1,449 @@
+"""The IVS ensemble on onnxruntime: load, validate the artifact's contract, warm up, query.
+
+The ONNX file is self-describing (docs/CONTRACTS.md, "ONNX ensemble"): its ``metadata_props["ivs"]``
+JSON names the format, the input size, the subtask names, the number of members K and the query
+hyperparameters (omega, kappa, lambda, rate). ``OnnxEnsemble`` checks all of it against what the
+control loop needs before it answers a single query; any mismatch raises ``ModelContractError``
+naming the file and the field, so a robot never starts with a model it cannot run.
+
+Query rule (paper, eq. 3): the action is the mean over the first ``j`` members; terminate when at
+least ``kappa`` of them give a termination probability ``>= omega``. Non-finite outputs (or
+probabilities outside [0, 1]) make the output ``valid = False`` with ``terminate = False`` and a
+zero ``mean_action``: the caller must hold.
+
+onnxruntime is imported only when a model is loaded; nothing here needs torch or onnx.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+FORMAT = "ivs-ensemble"
+SUPPORTED_FORMAT_VERSIONS = (1,)
+METADATA_KEY = "ivs"
+IMAGE_INPUT = "image"
+SUBTASK_INPUT = "subtask"
+ACTION_OUTPUT = "action"
+P_TERM_OUTPUT = "p_term"
+#: Subtask names the controller needs the model to know.
+REQUIRED_SUBTASKS = ("pick", "place")
+
+
+class ModelContractError(ValueError):
+    """The model file does not match the contract the control loop needs; refuse to start."""
+
+
+@dataclass(frozen=True)
+class EnsembleOutput:
+    """One ensemble query."""
+
+    actions: np.ndarray  # (j, 2) float, per-member action (mm, robot base frame)
+    p_term: np.ndarray  # (j,) float, per-member termination probability
+    mean_action: np.ndarray  # (2,) mean over members; zeros when not valid
+    terminate: bool  # at least kappa members with p_term >= omega (never when not valid)
+    votes: int = 0  # members with p_term >= omega
+    valid: bool = True  # False if any output was NaN/Inf or a probability outside [0, 1]
+
+
+def vote(actions: np.ndarray, p_term: np.ndarray, omega: float, kappa: int) -> EnsembleOutput:
+    """Combine per-member outputs by the paper's rule (mean action; >= kappa votes at omega)."""
+    actions = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
+    p_term = np.asarray(p_term, dtype=np.float64).reshape(-1)
+    valid = bool(
+        actions.shape[0] == p_term.shape[0]
+        and actions.shape[0] > 0
+        and np.isfinite(actions).all()
+        and np.isfinite(p_term).all()
+        and (p_term >= 0.0).all()
+        and (p_term <= 1.0).all()
+    )
+    if not valid:
+        return EnsembleOutput(actions, p_term, np.zeros(2), False, 0, False)
+    votes = int(np.count_nonzero(p_term >= omega))
+    return EnsembleOutput(actions, p_term, actions.mean(axis=0), votes >= kappa, votes, True)
+
+
+@dataclass(frozen=True)
+class EnsembleMetadata:
+    """The validated ``ivs`` metadata of an exported ensemble."""
+
+    format_version: int
+    input_name: str
+    height: int
+    width: int
+    channels: int
+    subtasks: tuple[str, ...]
+    members: int  # K, members in the graph
+    preprocess: dict[str, Any]  # PreprocessConfig as a dict
+    lambda_mm: float
+    nu_mm: float | None
+    omega: float
+    kappa: int
+    rate_hz: float
+    data_fingerprint: str | None = None
+    git_rev: str | None = None
+    created: str | None = None
+    train: dict[str, Any] = field(default_factory=dict)
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+
+def _need(d: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in d:
+        raise ModelContractError(f"{where}: metadata field '{key}' is missing")
+    return d[key]
+
+
+def _int(value: Any, name: str, where: str, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ModelContractError(f"{where}: '{name}' must be an integer >= {lo}, got {value!r}")
+    if hi is not None and value > hi:
+        raise ModelContractError(f"{where}: '{name}' must be <= {hi}, got {value!r}")
+    return value
+
+
+def _float(value: Any, name: str, where: str, lo: float, hi: float, lo_open: bool = True) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        bracket = "(" if lo_open else "["
+        raise ModelContractError(
+            f"{where}: '{name}' must be a number in {bracket}{lo}, {hi}], got {value!r}"
+        )
+    return float(value)
+
+
+def parse_metadata(
+    raw: str | Mapping[str, Any],
+    where: str = "model",
+    required_subtasks: Sequence[str] = REQUIRED_SUBTASKS,
+) -> EnsembleMetadata:
+    """Parse and validate the ``ivs`` metadata JSON (or dict). Raises ``ModelContractError``."""
+    if isinstance(raw, str):
+        try:
+            d = json.loads(raw)
+        except json.JSONDecodeError as e:
+            raise ModelContractError(f"{where}: 'ivs' metadata is not valid JSON ({e})") from e
+    else:
+        d = dict(raw)
+    if not isinstance(d, dict):
+        raise ModelContractError(f"{where}: 'ivs' metadata must be a JSON object")
+    fmt = _need(d, "format", where)
+    if fmt != FORMAT:
+        raise ModelContractError(f"{where}: format is {fmt!r}, expected {FORMAT!r}")
+    version = _need(d, "format_version", where)
+    if version not in SUPPORTED_FORMAT_VERSIONS or isinstance(version, bool):
+        raise ModelContractError(
+            f"{where}: format_version {version!r} is not supported by this deploy "
+            f"(supported: {list(SUPPORTED_FORMAT_VERSIONS)}); re-export the model or upgrade deploy"
+        )
+    inp = _need(d, "input", where)
+    if not isinstance(inp, dict):
+        raise ModelContractError(f"{where}: 'input' must be an object")
+    name = _need(inp, "name", where)
+    if name != IMAGE_INPUT:
+        raise ModelContractError(f"{where}: input.name is {name!r}, expected {IMAGE_INPUT!r}")
+    height = _int(_need(inp, "height", where), "input.height", where, 1)
+    width = _int(_need(inp, "width", where), "input.width", where, 1)
+    channels = _int(_need(inp, "channels", where), "input.channels", where, 1)
+    if channels != 3:
+        raise ModelContractError(f"{where}: input.channels is {channels}, expected 3 (RGB)")
+    if inp.get("dtype", "uint8") != "uint8":
+        raise ModelContractError(f"{where}: input.dtype is {inp.get('dtype')!r}, expected 'uint8'")
+    if inp.get("layout", "NHWC") != "NHWC":
+        raise ModelContractError(f"{where}: input.layout is {inp.get('layout')!r}, expected 'NHWC'")
+    subtasks = _need(d, "subtasks", where)
+    if (
+        not isinstance(subtasks, list)
+        or not subtasks
+        or not all(isinstance(s, str) for s in subtasks)
+        or len(set(subtasks)) != len(subtasks)
+    ):
+        raise ModelContractError(f"{where}: 'subtasks' must be a list of distinct names")
+    missing = [s for s in required_subtasks if s not in subtasks]
+    if missing:
+        raise ModelContractError(
+            f"{where}: subtasks {subtasks} lack {missing} that the controller needs"
+        )
+    members = _int(_need(d, "members", where), "members", where, 1)
+    preprocess = _need(d, "preprocess", where)
+    if not isinstance(preprocess, dict):
+        raise ModelContractError(f"{where}: 'preprocess' must be an object (PreprocessConfig)")
+    lambda_mm = _float(_need(d, "lambda_mm", where), "lambda_mm", where, 0.0, 10.0)
+    nu = d.get("nu_mm")
+    nu_mm = None if nu is None else _float(nu, "nu_mm", where, 0.0, 50.0, lo_open=False)
+    omega = _float(_need(d, "omega", where), "omega", where, 0.0, 1.0)
+    kappa = _int(_need(d, "kappa", where), "kappa", where, 1, members)
+    rate_hz = _float(d.get("rate_hz", 10.0), "rate_hz", where, 0.0, 1000.0)
+    train = d.get("train") or {}
+    return EnsembleMetadata(
+        format_version=int(version),
+        input_name=name,
+        height=height,
+        width=width,
+        channels=channels,
+        subtasks=tuple(subtasks),
+        members=members,
+        preprocess=dict(preprocess),
+        lambda_mm=lambda_mm,
+        nu_mm=nu_mm,
+        omega=omega,
+        kappa=kappa,
+        rate_hz=rate_hz,
+        data_fingerprint=d.get("data_fingerprint"),
+        git_rev=d.get("git_rev"),
+        created=d.get("created"),
+        train=dict(train) if isinstance(train, dict) else {},
+        raw=d,
+    )
+
+
+def default_kappa(meta_kappa: int, meta_members: int, members: int) -> int:
+    """kappa for the first ``members`` of a K-member ensemble: the metadata's kappa when all are
+    used, otherwise the same fraction of the members rounded up (K=4, kappa=3: j=2 -> 2, j=1 -> 1).
+    """
+    if members == meta_members:
+        return meta_kappa
+    return max(1, min(members, math.ceil(meta_kappa * members / meta_members - 1e-9)))
+
+
+def _import_onnxruntime() -> Any:
+    try:
+        import onnxruntime
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError(
+            "OnnxEnsemble needs onnxruntime: pip install 'ivs[deploy]' (or pip install onnxruntime)"
+        ) from e
+    return onnxruntime
+
+
+def _static_dim(dim: Any) -> int | None:
+    return dim if isinstance(dim, int) and not isinstance(dim, bool) and dim > 0 else None
+
+
+class OnnxEnsemble:
+    """An exported IVS ensemble run with onnxruntime on the CPU.
+
+    Args:
+        path: the ``.onnx`` file written by ``train/export.py``.
+        members: use the first ``j`` members (None: all K). Must be 1..K.
+        threads: onnxruntime intra-op threads (1 is plenty at 10 Hz; see BRIEF section 8).
+        omega, kappa: override the metadata's termination threshold and vote count.
+        warmup: queries run at load time so the first real query is not slow.
+        required_subtasks: subtask names the caller needs; missing ones refuse to load.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        members: int | None = None,
+        threads: int = 1,
+        omega: float | None = None,
+        kappa: int | None = None,
+        warmup: int = 3,
+        required_subtasks: Sequence[str] = REQUIRED_SUBTASKS,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
+    ) -> None:
+        self.path = Path(path)
+        where = f"model {self.path}"
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{where}: no such file")
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+        ort = _import_onnxruntime()
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self._session = ort.InferenceSession(
+                str(self.path), sess_options=opts, providers=list(providers)
+            )
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ModelContractError(f"{where}: onnxruntime cannot load it ({e})") from e
+        raw = self._session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
+        if raw is None:
+            raise ModelContractError(
+                f"{where}: no '{METADATA_KEY}' metadata; not an IVS ensemble from train/export.py"
+            )
+        self.metadata = parse_metadata(raw, where, required_subtasks)
+        self._check_graph(where)
+        k = self.metadata.members
+        if members is None:
+            members = k
+        if isinstance(members, bool) or not isinstance(members, int) or not 1 <= members <= k:
+            raise ModelContractError(f"{where}: members must be 1..{k} (the model has {k})")
+        self.members = members
+        self.omega = self.metadata.omega if omega is None else float(omega)
+        if not 0.0 < self.omega <= 1.0:
+            raise ValueError(f"omega must be in (0, 1], got {omega!r}")
+        self.kappa = default_kappa(self.metadata.kappa, k, members) if kappa is None else kappa
+        if isinstance(self.kappa, bool) or not isinstance(self.kappa, int):
+            raise ValueError(f"kappa must be an integer, got {kappa!r}")
+        if not 1 <= self.kappa <= members:
+            raise ValueError(f"kappa must be in 1..{members} (members used), got {self.kappa}")
+        self.threads = threads
+        self._subtask_index = {name: i for i, name in enumerate(self.metadata.subtasks)}
+        self.warmup_ms = self._warmup(warmup)
+        log.info(
+            "loaded %s: %d/%d members, omega %.2f, kappa %d, lambda %.2f mm, %.1f Hz, "
+            "input %dx%d, warm-up %.1f ms",
+            self.path,
+            self.members,
+            k,
+            self.omega,
+            self.kappa,
+            self.lambda_mm,
+            self.rate_hz,
+            self.metadata.height,
+            self.metadata.width,
+            self.warmup_ms,
+        )
+
+    # --- what the controller reads -------------------------------------------------------
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(height, width) of the crops the model takes."""
+        return self.metadata.height, self.metadata.width
+
+    @property
+    def lambda_mm(self) -> float:
+        return self.metadata.lambda_mm
+
+    @property
+    def rate_hz(self) -> float:
+        return self.metadata.rate_hz
+
+    @property
+    def subtasks(self) -> tuple[str, ...]:
+        return self.metadata.subtasks
+
+    @property
+    def preprocess_config(self) -> dict[str, Any]:
+        """The PreprocessConfig (as a dict) the model was trained with."""
+        return dict(self.metadata.preprocess)
+
+    def describe(self) -> dict[str, Any]:
+        """A JSON-ready summary for status pages and result files."""
+        m = self.metadata
+        return {
+            "path": str(self.path),
+            "members": self.members,
+            "members_in_model": m.members,
+            "omega": self.omega,
+            "kappa": self.kappa,
+            "lambda_mm": m.lambda_mm,
+            "nu_mm": m.nu_mm,
+            "rate_hz": m.rate_hz,
+            "input": [m.height, m.width, m.channels],
+            "subtasks": list(m.subtasks),
+            "threads": self.threads,
+            "format_version": m.format_version,
+            "data_fingerprint": m.data_fingerprint,
+            "git_rev": m.git_rev,
+            "created": m.created,
+            "warmup_ms": self.warmup_ms,
+        }
+
+    # --- queries ---------------------------------------------------------------------------
+    def subtask_index(self, subtask: str | int) -> int:
+        if isinstance(subtask, str):
+            if subtask not in self._subtask_index:
+                raise ValueError(f"unknown subtask {subtask!r}; the model knows {self.subtasks}")
+            return self._subtask_index[subtask]
+        if isinstance(subtask, (int, np.integer)) and 0 <= int(subtask) < len(self.subtasks):
+            return int(subtask)
+        raise ValueError(f"unknown subtask {subtask!r}; the model knows {self.subtasks}")
+
+    def raw(self, crops: np.ndarray, subtasks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run the graph on a batch: crops uint8 (N, H, W, 3), subtasks int64 (N,).
+        Returns all K members: action (K, N, 2) and p_term (K, N)."""
+        action, p_term = self._session.run(
+            [ACTION_OUTPUT, P_TERM_OUTPUT],
+            {IMAGE_INPUT: crops, SUBTASK_INPUT: subtasks},
+        )
+        return np.asarray(action), np.asarray(p_term)
+
+    def query(self, crop: np.ndarray, subtask: str | int) -> EnsembleOutput:
+        """Query the first ``members`` members on one preprocessed crop (uint8 (H, W, 3))."""
+        h, w = self.input_size
+        if not isinstance(crop, np.ndarray) or crop.dtype != np.uint8 or crop.shape != (h, w, 3):
+            got = (
+                f"{crop.dtype} {crop.shape}"
+                if isinstance(crop, np.ndarray)
+                else type(crop).__name__
+            )
+            raise ValueError(f"crop must be uint8 ({h}, {w}, 3), got {got}")
+        idx = self.subtask_index(subtask)
+        action, p_term = self.raw(np.ascontiguousarray(crop)[None], np.array([idx], dtype=np.int64))
+        j = self.members
+        if action.shape[:2] != (self.metadata.members, 1) or p_term.shape[:2] != (
+            self.metadata.members,
+            1,
+        ):
+            log.error("model output shapes %s, %s break the contract", action.shape, p_term.shape)
+            return EnsembleOutput(np.zeros((0, 2)), np.zeros(0), np.zeros(2), False, 0, False)
+        return vote(action[:j, 0, :], p_term[:j, 0], self.omega, self.kappa)
+
+    # --- internals ---------------------------------------------------------------------------
+    def _check_graph(self, where: str) -> None:
+        m = self.metadata
+        inputs = {i.name: i for i in self._session.get_inputs()}
+        outputs = {o.name: o for o in self._session.get_outputs()}
+        for name, dtype in ((IMAGE_INPUT, "tensor(uint8)"), (SUBTASK_INPUT, "tensor(int64)")):
+            if name not in inputs:
+                raise ModelContractError(f"{where}: graph has no input '{name}' ({list(inputs)})")
+            if inputs[name].type != dtype:
+                raise ModelContractError(
+                    f"{where}: input '{name}' is {inputs[name].type}, expected {dtype}"
+                )
+        shape = list(inputs[IMAGE_INPUT].shape)
+        if len(shape) != 4:
+            raise ModelContractError(f"{where}: input '{IMAGE_INPUT}' has rank {len(shape)} != 4")
+        for axis, want in ((1, m.height), (2, m.width), (3, m.channels)):
+            got = _static_dim(shape[axis])
+            if got is not None and got != want:
+                raise ModelContractError(
+                    f"{where}: input '{IMAGE_INPUT}' shape {shape} does not match the metadata "
+                    f"input size ({m.height}, {m.width}, {m.channels})"
+                )
+        for name, rank in ((ACTION_OUTPUT, 3), (P_TERM_OUTPUT, 2)):
+            if name not in outputs:
+                raise ModelContractError(f"{where}: graph has no output '{name}' ({list(outputs)})")
+            oshape = list(outputs[name].shape)
+            if len(oshape) != rank:
+                raise ModelContractError(
+                    f"{where}: output '{name}' has rank {len(oshape)} != {rank}"
+                )
+            k = _static_dim(oshape[0])
+            if k is not None and k != m.members:
+                raise ModelContractError(
+                    f"{where}: output '{name}' has {k} members, metadata says {m.members}"
+                )
+        last = _static_dim(list(outputs[ACTION_OUTPUT].shape)[2])
+        if last is not None and last != 2:
+            raise ModelContractError(f"{where}: output '{ACTION_OUTPUT}' last dim is {last} != 2")
+
+    def _warmup(self, n: int) -> float:
+        """Run ``n`` queries per subtask on a blank crop; return the last latency (ms)."""
+        h, w = self.input_size
+        crop = np.zeros((h, w, 3), dtype=np.uint8)
+        last = 0.0
+        for _ in range(max(0, n)):
+            for name in self.subtasks:
+                t = time.perf_counter()
+                self.query(crop, name)
+                last = (time.perf_counter() - t) * 1e3
+        return last

@@ -1,0 +1,495 @@
+"""The correction phase of IVS: a paced visual-servo loop on the Robot/Camera/Clock protocols.
+
+One correction (paper section IV, "correction phase"):
+
+    repeat at rate_hz on absolute deadlines of the injected clock:
+        capture   frame = camera.read()                       (newest frame)
+        preprocess crop = preprocess(frame.rgb, center_px)    (the shared deploy.preprocess)
+        infer     out = policy.query(crop, subtask)           (ensemble: mean action, votes)
+        if out.terminate: stop
+        command   robot.move_to(commanded_pose + step)         (non-blocking; the robot keeps
+                                                               moving while the next frame is taken)
+
+Safety (all counted in the result, all on purpose testable):
+
+- the commanded position never leaves a disk of ``radius_mm`` around the approach point (the
+  commanded pose when the correction started); targets outside are projected onto its rim;
+- each step is at most ``max_step_mm`` long;
+- after ``time_limit_s`` without termination the correction ends as ``timeout`` (a recorded
+  failure, never an endless loop);
+- a NaN/Inf policy output, a stale frame (repeated or older ``seq``, or older than
+  ``max_frame_age_s``) or a missing frame (``read`` raised or returned None) makes the robot hold
+  for that tick; ``max_consecutive_faults`` such ticks in a row end the correction as ``fault``;
+- an ``abort`` event is checked every tick (and once more right before commanding), which ends the
+  correction as ``aborted``;
+- ``robot.hold()`` runs in ``finally`` whatever happens, exceptions included.
+
+Corrections are relative to ``robot.commanded_pose()`` (the setpoint, as on the dVRK: BRIEF §6),
+never to an encoder or camera estimate.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from deploy.clock import WallClock
+from deploy.interfaces import Camera, Clock, Frame, Pose, Robot
+from deploy.onnx_policy import EnsembleOutput
+from deploy.timing import CycleTimer, Rate
+
+log = logging.getLogger(__name__)
+
+#: (rgb uint8 (H, W, 3), center_px (2,) = (u, v)) -> crop uint8 (S, S, 3)
+PreprocessFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+OUTCOMES = ("terminated", "timeout", "aborted", "fault")
+FAULT_KINDS = ("missing_frame", "stale_frame", "invalid_output")
+
+
+class Policy(Protocol):
+    """What the loop needs from a policy (``OnnxEnsemble`` satisfies it; tests use fakes)."""
+
+    def query(self, crop: np.ndarray, subtask: str) -> EnsembleOutput: ...
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Parameters of one correction. ``None`` fields come from the model's metadata."""
+
+    rate_hz: float | None = None  # corrective updates per second (None: metadata rate_hz, 10)
+    step_mm: float | None = None  # lambda, length of one corrective step (None: metadata, 1 mm)
+    normalize_step: bool = True  # True: step = step_mm * unit(mean action); False: mean action
+    max_step_mm: float = 1.5  # hard clip on one step's length
+    radius_mm: float = 6.0  # never command farther than this from the approach point
+    time_limit_s: float = 4.0  # no termination by then -> outcome "timeout"
+    max_frame_age_s: float = 0.25  # frames older than this (on the loop's clock) are stale
+    max_consecutive_faults: int = 10  # this many hold ticks in a row -> outcome "fault"
+    speed_mm_s: float | None = None  # move speed (None: step_mm * rate_hz, one step per tick)
+    min_action_mm: float = 1e-6  # a mean action shorter than this commands nothing
+    record_trace: bool = True  # keep a per-tick trace in the result
+
+    def __post_init__(self) -> None:
+        for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ServoConfig.{name} must be a positive number, got {v!r}")
+        for name in ("rate_hz", "step_mm", "speed_mm_s"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ServoConfig.{name} must be None or positive, got {v!r}")
+        if self.max_consecutive_faults < 1:
+            raise ValueError("ServoConfig.max_consecutive_faults must be >= 1")
+
+    def resolve(self, policy: object) -> ServoConfig:
+        """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``)."""
+        rate = self.rate_hz or float(getattr(policy, "rate_hz", None) or 10.0)
+        step = self.step_mm or float(getattr(policy, "lambda_mm", None) or 1.0)
+        speed = self.speed_mm_s or step * rate
+        return ServoConfig(
+            **{**asdict(self), "rate_hz": rate, "step_mm": step, "speed_mm_s": speed}
+        )
+
+
+@dataclass(frozen=True)
+class Tick:
+    """One control tick of a correction (kept when ``record_trace``)."""
+
+    t: float  # loop clock at the start of the tick
+    event: str  # "move", "terminate", "hold:<fault kind>", "noop"
+    frame_seq: int | None = None
+    votes: int | None = None
+    action: tuple[float, float] | None = None  # mean action (mm)
+    target: tuple[float, float] | None = None  # commanded target after clipping (mm)
+
+
+@dataclass(frozen=True)
+class CorrectionResult:
+    """What one correction did. ``outcome`` is one of ``OUTCOMES``."""
+
+    outcome: str
+    subtask: str
+    updates: int  # corrective moves commanded
+    time_s: float  # loop-clock time from start to end
+    distance_mm: float  # sum of commanded step lengths
+    start: Pose  # commanded pose when the correction began (the approach point)
+    end: Pose  # commanded pose when it ended
+    faults: dict[str, int]  # hold ticks by kind (FAULT_KINDS)
+    step_clips: int  # steps shortened to max_step_mm
+    radius_clips: int  # targets pulled back inside radius_mm
+    timing: dict[str, Any]  # CycleTimer.summary() of this correction
+    config: dict[str, Any]  # the resolved ServoConfig
+    trace: tuple[Tick, ...] = field(default=(), repr=False)
+    error: str | None = None  # set if an exception ended it (outcome "fault")
+
+    @property
+    def terminated(self) -> bool:
+        return self.outcome == "terminated"
+
+    def to_dict(self, trace: bool = False) -> dict[str, Any]:
+        """JSON-ready dict (the per-tick trace only when asked). ``status`` repeats ``outcome``."""
+        d = asdict(self)
+        d["status"] = self.outcome
+        d["start"] = asdict(self.start)
+        d["end"] = asdict(self.end)
+        if not trace:
+            d.pop("trace")
+        return d
+
+
+def clip_step(step: np.ndarray, max_len: float) -> tuple[np.ndarray, bool]:
+    """Shorten ``step`` to at most ``max_len``; return it and whether it was clipped."""
+    n = float(np.linalg.norm(step))
+    if n > max_len:
+        return step * (max_len / n), True
+    return step, False
+
+
+def clip_to_disk(p: np.ndarray, center: np.ndarray, radius: float) -> tuple[np.ndarray, bool]:
+    """Project ``p`` onto the closed disk (center, radius); return it and whether it moved."""
+    d = p - center
+    n = float(np.linalg.norm(d))
+    if n > radius:
+        return center + d * (radius / n), True
+    return p, False
+
+
+def run_correction(
+    robot: Robot,
+    camera: Camera,
+    policy: Policy,
+    preprocess: PreprocessFn,
+    center_px: np.ndarray | tuple[float, float],
+    subtask: str,
+    *,
+    clock: Clock | None = None,
+    cfg: ServoConfig = ServoConfig(),
+    abort: threading.Event | None = None,
+    timer: CycleTimer | None = None,
+) -> CorrectionResult:
+    """Run one visual-servo correction until termination, timeout, abort or fault.
+
+    Args:
+        robot, camera: the backend (sim2d, the dVRK adapter or fakes), already connected; the
+            robot should be at the approach point (the correction is bounded around where it
+            starts).
+        policy: ``query(crop, subtask) -> EnsembleOutput`` (e.g. ``OnnxEnsemble``).
+        preprocess: ``(rgb, center_px) -> crop``; see ``preprocess_from_policy``.
+        center_px: pixel (u, v) of the target peg in the camera image (from perception).
+        subtask: "pick" or "place".
+        clock: pacing clock (default: wall clock); the simulator passes its own.
+        cfg: limits and rates; ``None`` fields are resolved from the policy's metadata.
+        abort: set from another thread to end the correction within one tick.
+        timer: optional CycleTimer to accumulate into (e.g. one for a whole evaluation).
+
+    Returns a ``CorrectionResult``. The robot is left holding in every case. Camera errors count
+    as missing frames; an exception from preprocess, policy or robot propagates (after the hold).
+    """
+    run = _Correction(
+        robot,
+        camera,
+        policy,
+        preprocess,
+        center_px,
+        subtask,
+        clock or WallClock(),
+        cfg.resolve(policy),
+        abort or threading.Event(),
+    )
+    try:
+        return run.run()
+    finally:
+        if timer is not None:
+            timer.merge(run.timer)
+
+
+def _pair(v: np.ndarray) -> tuple[float, float]:
+    return float(v[0]), float(v[1])
+
+
+class _Correction:
+    """The state of one correction; ``run()`` is the loop, ``_tick()`` one control tick."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        camera: Camera,
+        policy: Policy,
+        preprocess: PreprocessFn,
+        center_px: np.ndarray | tuple[float, float],
+        subtask: str,
+        clock: Clock,
+        cfg: ServoConfig,
+        abort: threading.Event,
+    ) -> None:
+        assert cfg.rate_hz and cfg.step_mm and cfg.speed_mm_s, "cfg must be resolved"
+        self.robot, self.camera, self.policy = robot, camera, policy
+        self.preprocess, self.subtask, self.clock = preprocess, subtask, clock
+        self.cfg, self.abort = cfg, abort
+        self.rate_hz: float = cfg.rate_hz
+        self.step_mm: float = cfg.step_mm
+        self.speed: float = cfg.speed_mm_s
+        self.center = np.asarray(center_px, dtype=float).reshape(2)
+        self.timer = CycleTimer(period_s=1.0 / cfg.rate_hz)
+        self.faults = dict.fromkeys(FAULT_KINDS, 0)
+        self.trace: list[Tick] = []
+        self.updates = 0
+        self.distance = 0.0
+        self.step_clips = 0
+        self.radius_clips = 0
+        self.consecutive_faults = 0
+        self.last_seq: int | None = None
+        self.start = robot.commanded_pose()
+        self.approach = self.start.xy()
+
+    def run(self) -> CorrectionResult:
+        cfg = self.cfg
+        t_start = self.clock.now()
+        log.info(
+            "correction %s: start (%.2f, %.2f) mm, crop centre (%.1f, %.1f) px, %.1f Hz, "
+            "step %.2f mm, radius %.1f mm, limit %.1f s",
+            self.subtask,
+            self.start.x,
+            self.start.y,
+            self.center[0],
+            self.center[1],
+            self.rate_hz,
+            self.step_mm,
+            cfg.radius_mm,
+            cfg.time_limit_s,
+        )
+        outcome = "fault"
+        error: str | None = None
+        rate = Rate(self.clock, self.rate_hz)
+        try:
+            while True:
+                now = self.clock.now()
+                if self.abort.is_set():
+                    outcome = "aborted"
+                    break
+                if now - t_start >= cfg.time_limit_s - 1e-9:
+                    outcome = "timeout"
+                    break
+                if self.consecutive_faults >= cfg.max_consecutive_faults:
+                    outcome = "fault"
+                    error = f"{self.consecutive_faults} faulty ticks in a row"
+                    break
+                with self.timer.cycle():
+                    ended = self._tick(now)
+                if ended is not None:
+                    outcome = ended
+                    break
+                if rate.sleep():
+                    self.timer.count_overrun()
+        finally:
+            self.robot.hold()
+        elapsed = self.clock.now() - t_start
+        result = CorrectionResult(
+            outcome=outcome,
+            subtask=self.subtask,
+            updates=self.updates,
+            time_s=elapsed,
+            distance_mm=self.distance,
+            start=self.start,
+            end=self.robot.commanded_pose(),
+            faults=dict(self.faults),
+            step_clips=self.step_clips,
+            radius_clips=self.radius_clips,
+            timing=self.timer.summary(),
+            config=asdict(cfg),
+            trace=tuple(self.trace),
+            error=error,
+        )
+        log.info(
+            "correction %s %s: %d updates, %.2f s, %.2f mm, faults %s, clips step %d radius %d",
+            self.subtask,
+            outcome,
+            self.updates,
+            elapsed,
+            self.distance,
+            {k: v for k, v in self.faults.items() if v},
+            self.step_clips,
+            self.radius_clips,
+        )
+        return result
+
+    # --- one tick --------------------------------------------------------------------------
+    def _tick(self, now: float) -> str | None:
+        """Capture, preprocess, infer, command. Returns an outcome if the correction ends."""
+        with self.timer.section("capture"):
+            frame = self._capture()
+        if frame is None:
+            return self._hold("missing_frame", now)
+        if self._is_stale(frame, now):
+            return self._hold("stale_frame", now, frame.seq)
+        self.last_seq = frame.seq
+        with self.timer.section("preprocess"):
+            crop = self.preprocess(frame.rgb, self.center)
+        with self.timer.section("infer"):
+            out = self.policy.query(crop, self.subtask)
+        if not out.valid:
+            return self._hold("invalid_output", now, frame.seq)
+        self.consecutive_faults = 0
+        if out.terminate:
+            self._record(Tick(now, "terminate", frame.seq, out.votes, _pair(out.mean_action)))
+            return "terminated"
+        if self.abort.is_set():  # never command after an abort request
+            return "aborted"
+        with self.timer.section("command"):
+            self._command(out, now, frame.seq)
+        return None
+
+    def _capture(self) -> Frame | None:
+        try:
+            frame = self.camera.read()
+        except Exception as e:  # camera backends raise many kinds; all mean "no frame"
+            log.warning("camera read failed: %s: %s", type(e).__name__, e)
+            return None
+        if frame is None or getattr(frame, "rgb", None) is None:
+            return None
+        return frame
+
+    def _is_stale(self, frame: Frame, now: float) -> bool:
+        if self.last_seq is not None and frame.seq <= self.last_seq:
+            return True
+        return (now - frame.t) > self.cfg.max_frame_age_s
+
+    def _hold(self, kind: str, now: float, seq: int | None = None) -> None:
+        self.faults[kind] += 1
+        self.consecutive_faults += 1
+        self.robot.hold()
+        log.warning(
+            "correction hold: %s at t=%.3f (%d in a row)", kind, now, self.consecutive_faults
+        )
+        self._record(Tick(now, f"hold:{kind}", seq))
+        return None
+
+    def _command(self, out: EnsembleOutput, now: float, seq: int) -> None:
+        cfg = self.cfg
+        base = self.robot.commanded_pose()
+        action = np.asarray(out.mean_action, dtype=float).reshape(2)
+        norm = float(np.linalg.norm(action))
+        if norm < cfg.min_action_mm:
+            self._record(Tick(now, "noop", seq, out.votes, _pair(action)))
+            return
+        step = action * (self.step_mm / norm) if cfg.normalize_step else action
+        step, clipped = clip_step(step, cfg.max_step_mm)
+        self.step_clips += clipped
+        target, pulled = clip_to_disk(base.xy() + step, self.approach, cfg.radius_mm)
+        self.radius_clips += pulled
+        if pulled and self.radius_clips == 1:
+            log.warning(
+                "correction target pulled back inside %.1f mm of the approach point", cfg.radius_mm
+            )
+        applied = self.robot.move_to(
+            Pose(float(target[0]), float(target[1]), base.roll), speed=self.speed
+        )
+        self.updates += 1
+        self.distance += float(np.linalg.norm(applied.xy() - base.xy()))
+        self._record(Tick(now, "move", seq, out.votes, _pair(action), (applied.x, applied.y)))
+
+    def _record(self, tick: Tick) -> None:
+        if self.cfg.record_trace:
+            self.trace.append(tick)
+
+
+class VisualServo:
+    """A configured correction controller: policy + preprocessing + clock + limits.
+
+    Build it once at startup (``check`` refuses incompatible parts), then call ``correct`` for
+    each pick and place.
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        preprocess: PreprocessFn | None = None,
+        clock: Clock | None = None,
+        cfg: ServoConfig = ServoConfig(),
+    ) -> None:
+        self.policy = policy
+        self.preprocess = preprocess if preprocess is not None else preprocess_from_policy(policy)
+        self.clock = clock or WallClock()
+        self.cfg = cfg.resolve(policy)
+
+    def check(self, frame_shape: tuple[int, ...]) -> None:
+        """Refuse to start unless a frame of ``frame_shape`` preprocesses to what the policy takes.
+
+        Raises ``ValueError`` naming both shapes.
+        """
+        check_preprocess(self.policy, self.preprocess, frame_shape)
+
+    def correct(
+        self,
+        robot: Robot,
+        camera: Camera,
+        center_px: np.ndarray | tuple[float, float],
+        subtask: str,
+        abort: threading.Event | None = None,
+        timer: CycleTimer | None = None,
+    ) -> CorrectionResult:
+        return run_correction(
+            robot,
+            camera,
+            self.policy,
+            self.preprocess,
+            center_px,
+            subtask,
+            clock=self.clock,
+            cfg=self.cfg,
+            abort=abort,
+            timer=timer,
+        )
+
+
+def preprocess_from_config(cfg: Mapping[str, Any]) -> PreprocessFn:
+    """Build ``(rgb, center_px) -> crop`` from a PreprocessConfig dict with ``deploy.preprocess``
+    (the one implementation shared with training)."""
+    try:
+        from deploy import preprocess as pp
+    except ImportError as e:  # pragma: no cover - only before deploy/preprocess.py exists
+        raise ImportError("deploy.preprocess is not available; it ships with ivs[deploy]") from e
+    cls = pp.PreprocessConfig
+    from_dict = getattr(cls, "from_dict", None)
+    try:
+        pcfg = from_dict(dict(cfg)) if callable(from_dict) else cls(**dict(cfg))
+    except (TypeError, ValueError, KeyError) as e:
+        raise ValueError(f"the model's preprocess config {dict(cfg)} is not valid here: {e}") from e
+
+    def fn(rgb: np.ndarray, center_px: np.ndarray) -> np.ndarray:
+        return pp.preprocess(rgb, center_px, pcfg)
+
+    return fn
+
+
+def preprocess_from_policy(policy: object) -> PreprocessFn:
+    """The preprocessing the policy was trained with (its ``preprocess_config`` metadata)."""
+    cfg = getattr(policy, "preprocess_config", None)
+    if cfg is None:
+        raise ValueError("policy carries no preprocess_config; pass preprocess= explicitly")
+    return preprocess_from_config(cfg)
+
+
+def check_preprocess(
+    policy: object, preprocess: PreprocessFn, frame_shape: tuple[int, ...]
+) -> None:
+    """Run ``preprocess`` on a blank frame and check the crop matches ``policy.input_size``."""
+    if len(frame_shape) != 3 or frame_shape[2] != 3:
+        raise ValueError(f"camera frames must be (H, W, 3) RGB, got shape {frame_shape}")
+    rgb = np.zeros(frame_shape, dtype=np.uint8)
+    center = np.array([frame_shape[1] / 2.0, frame_shape[0] / 2.0])
+    crop = preprocess(rgb, center)
+    size = getattr(policy, "input_size", None)
+    if not isinstance(crop, np.ndarray) or crop.dtype != np.uint8 or crop.ndim != 3:
+        raise ValueError(f"preprocess must return a uint8 (H, W, 3) crop, got {type(crop)}")
+    if size is not None and tuple(crop.shape) != (int(size[0]), int(size[1]), 3):
+        raise ValueError(
+            f"preprocess makes {tuple(crop.shape)} crops but the model takes "
+            f"({size[0]}, {size[1]}, 3): the model and this deploy disagree on preprocessing"
+        )

@@ -1,0 +1,164 @@
+"""The paper's trial: 6 transfers left -> right, then the transferred blocks back right -> left.
+
+A transfer is a successful pick followed by a successful place. A failed pick or place ends that
+transfer and takes its block out of play, so a trial with failures has fewer than 12 transfers.
+Success is decided by a ``Referee``: the simulator's judge, or an operator on the real robot.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .coarse import CoarsePolicy, plan_pick
+from .interfaces import Clock
+
+log = logging.getLogger(__name__)
+
+LEFT_PEGS = (0, 1, 2, 3, 4, 5)
+RIGHT_PEGS = (6, 7, 8, 9, 10, 11)
+
+
+class Referee(Protocol):
+    def pick_succeeded(self, block_id: int) -> bool: ...
+
+    def place_succeeded(self, block_id: int, peg_id: int) -> bool: ...
+
+
+class Observation(Protocol):
+    """What the coarse planner perceives (``sim2d.Perception`` has this shape)."""
+
+    pegs: np.ndarray
+    blocks: list
+
+
+@dataclass
+class SubtaskRecord:
+    """One pick or place: outcome and, if a correction ran, its numbers."""
+
+    kind: str  # "pick" | "place"
+    block_id: int
+    peg_id: int
+    success: bool
+    correction: dict | None = None
+
+
+@dataclass
+class TransferRecord:
+    block_id: int
+    src_peg: int
+    dst_peg: int
+    pick_ok: bool
+    place_ok: bool | None  # None: not attempted (pick failed)
+    time_s: float
+    subtasks: list[SubtaskRecord] = field(default_factory=list)
+
+    @property
+    def success(self) -> bool:
+        return bool(self.pick_ok and self.place_ok)
+
+
+Corrector = Callable[[str, int, np.ndarray], dict | None]
+"""corrector(subtask, target_peg_id, target_peg_xy) -> correction summary, or None to skip.
+It runs between approach and completion."""
+
+
+@dataclass
+class TrialResult:
+    seed: int
+    transfers: list[TransferRecord]
+    sim_time_s: float
+
+    def to_dict(self) -> dict:
+        return {"seed": self.seed, "sim_time_s": self.sim_time_s,
+                "transfers": [asdict(t) | {"success": t.success} for t in self.transfers]}
+
+
+def run_transfer(coarse: CoarsePolicy, clock: Clock, perceive: Callable[[], Observation],
+                 referee: Referee, block_id: int, src_peg: int, dst_peg: int,
+                 corrector: Corrector | None = None) -> TransferRecord:
+    """Pick ``block_id`` from ``src_peg`` and place it on ``dst_peg``."""
+    t0 = clock.now()
+    obs = perceive()
+    b = next(b for b in obs.blocks if b.block_id == block_id)
+    plan = plan_pick(block_id, b.x, b.y, b.yaw, coarse.cfg.preferred_roll)
+    rec = TransferRecord(block_id, src_peg, dst_peg, False, None, 0.0)
+    coarse.approach_pick(plan)
+    corr = corrector("pick", src_peg, obs.pegs[src_peg]) if corrector else None
+    coarse.complete_pick()
+    rec.pick_ok = referee.pick_succeeded(block_id)
+    rec.subtasks.append(SubtaskRecord("pick", block_id, src_peg, rec.pick_ok, corr))
+    if not rec.pick_ok:
+        coarse.abandon_pick()
+        rec.time_s = clock.now() - t0
+        return rec
+    obs = perceive()
+    coarse.approach_place(plan, obs.pegs[dst_peg])
+    corr = corrector("place", dst_peg, obs.pegs[dst_peg]) if corrector else None
+    coarse.complete_place()
+    rec.place_ok = referee.place_succeeded(block_id, dst_peg)
+    rec.subtasks.append(SubtaskRecord("place", block_id, dst_peg, rec.place_ok, corr))
+    rec.time_s = clock.now() - t0
+    return rec
+
+
+def run_trial(coarse: CoarsePolicy, clock: Clock, perceive: Callable[[], Observation],
+              referee: Referee, seed: int, corrector: Corrector | None = None,
+              on_transfer: Callable[[TransferRecord], None] | None = None) -> TrialResult:
+    """One full trial on a scene whose blocks start on the left pegs (block i on left peg i)."""
+    t_start = clock.now()
+    obs = perceive()
+    start = {b.block_id: b.peg_id for b in obs.blocks}
+    transfers: list[TransferRecord] = []
+    moved: list[tuple[int, int, int]] = []
+    for block_id in sorted(start):
+        src = start[block_id]
+        dst = RIGHT_PEGS[LEFT_PEGS.index(src)]
+        rec = run_transfer(coarse, clock, perceive, referee, block_id, src, dst, corrector)
+        transfers.append(rec)
+        if on_transfer:
+            on_transfer(rec)
+        if rec.success:
+            moved.append((block_id, dst, src))
+    for block_id, src, dst in moved:
+        rec = run_transfer(coarse, clock, perceive, referee, block_id, src, dst, corrector)
+        transfers.append(rec)
+        if on_transfer:
+            on_transfer(rec)
+    return TrialResult(seed, transfers, clock.now() - t_start)
+
+
+def summarize(policy: str, instrument: str, seed: int, trials: list[TrialResult],
+              wall_time_s: float) -> dict:
+    """The JSON fields of ``ivs-deploy eval`` (rates as fractions, times in seconds)."""
+    picks = [s for t in trials for tr in t.transfers for s in tr.subtasks if s.kind == "pick"]
+    places = [s for t in trials for tr in t.transfers for s in tr.subtasks if s.kind == "place"]
+    transfers = [tr for t in trials for tr in t.transfers]
+    ok = [tr for tr in transfers if tr.success]
+
+    def rate(n: int, d: int) -> float:
+        return n / d if d else 0.0
+
+    out = {
+        "policy": policy,
+        "instrument": instrument,
+        "trials": len(trials),
+        "seed": seed,
+        "picks_attempted": len(picks),
+        "picks_succeeded": sum(s.success for s in picks),
+        "places_attempted": len(places),
+        "places_succeeded": sum(s.success for s in places),
+        "transfers_attempted": len(transfers),
+        "transfers_succeeded": len(ok),
+        "pick_success_rate": rate(sum(s.success for s in picks), len(picks)),
+        "place_success_rate": rate(sum(s.success for s in places), len(places)),
+        "transfer_success_rate": rate(len(ok), len(transfers)),
+        "mean_transfer_time_s": float(np.mean([tr.time_s for tr in ok])) if ok else 0.0,
+        "sim_time_s": float(sum(t.sim_time_s for t in trials)),
+        "wall_time_s": float(wall_time_s),
+    }
+    return out

@@ -1,0 +1,61 @@
+"""Simulator benchmark: physics steps/s, frame render time, sim/wall ratio of a whole UNCAL trial
+on one core with rendering on (a frame rendered every camera period). Prints JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from deploy.coarse import CoarsePolicy
+from deploy.sim_backend import SimSession
+from deploy.trial import run_trial
+from sim2d.cli import bench
+
+
+class RenderingClock:
+    """Steps the world in camera periods and renders a frame each period."""
+
+    def __init__(self, session: SimSession, fps: float) -> None:
+        self.s, self.period, self.frames = session, 1.0 / fps, 0
+        self.next_frame = session.clock.now()
+
+    def now(self) -> float:
+        return self.s.clock.now()
+
+    def sleep_until(self, t: float) -> None:
+        while self.next_frame <= t:
+            self.s.clock.sleep_until(self.next_frame)
+            self.s.world.render()
+            self.frames += 1
+            self.next_frame += self.period
+        self.s.clock.sleep_until(t)
+
+
+def trial_ratio(fps: float | None, seed: int = 0) -> dict:
+    s = SimSession.make("A", seed, render=fps is not None)
+    clock = RenderingClock(s, fps) if fps else s.clock
+    coarse = CoarsePolicy(s.robot, clock)
+    t0 = time.perf_counter()
+    tr = run_trial(coarse, clock, s.perceive, s.referee, seed)
+    wall = time.perf_counter() - t0
+    return {"fps": fps, "sim_s": tr.sim_time_s, "wall_s": wall, "ratio": tr.sim_time_s / wall,
+            "frames": getattr(clock, "frames", 0)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    out = bench()
+    out["trial_no_render"] = trial_ratio(None)
+    out["trial_render_10fps"] = trial_ratio(10.0)
+    out["trial_render_30fps"] = trial_ratio(30.0)
+    print(json.dumps(out, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

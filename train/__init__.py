@@ -1,0 +1,5 @@
+"""train: fit the IVS CNN ensemble on recorded demonstrations and export it to ONNX.
+
+Reads demos only through ``collect.store.DemoReader``; preprocesses frames with
+``deploy.preprocess`` (the one implementation shared with the robot side).
+"""

@@ -1,0 +1,167 @@
+"""``ivs-train``: a thin command line over :func:`train.fit.fit` and :func:`train.export.export`.
+
+ivs-train fit --data STORE --out RUN_DIR [--ensemble K --epochs E --seed S ...]
+ivs-train export --run RUN_DIR --out MODEL.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+from collect.store import StoreError
+from deploy.preprocess import PreprocessConfig
+from train.dataset import AugmentConfig
+from train.model import ModelConfig
+
+if TYPE_CHECKING:
+    from train.fit import FitConfig
+
+log = logging.getLogger(__name__)
+
+__all__ = ["build_fit_config", "main"]
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ivs-train", description="Train and export the IVS ensemble.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    d_model = ModelConfig()
+    f = sub.add_parser("fit", help="train (or resume) an ensemble on a demo store")
+    f.add_argument("--data", required=True, help="demo store directory")
+    f.add_argument("--out", required=True, help="run directory (resumed if it holds this run)")
+    f.add_argument("--ensemble", type=int, default=d_model.members, help="members k")
+    f.add_argument("--epochs", type=int, default=None, help="epochs (default from FitConfig)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--batch-size", type=int, default=None, help="frames per member per step")
+    f.add_argument("--lr", type=float, default=None)
+    f.add_argument("--mu", type=float, default=None, help="termination loss weight")
+    f.add_argument("--threads", type=int, default=None, help="torch threads")
+    f.add_argument("--channels", type=_ints, default=None, help="conv channels, e.g. 16,32,64,64")
+    f.add_argument("--hidden", type=int, default=None, help="dense head width")
+    f.add_argument("--dropout", type=float, default=None)
+    f.add_argument("--first-stride", type=int, default=None)
+    f.add_argument("--val-fraction", type=float, default=None)
+    f.add_argument("--member-fraction", type=float, default=None)
+    f.add_argument("--max-steps", type=int, default=None, help="cap steps per epoch (smoke runs)")
+    f.add_argument("--crop-size", type=int, default=None, help="preprocessing crop side (px)")
+    f.add_argument("--radius-px", type=float, default=None, help="colour-crop radius (px)")
+    f.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
+    f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    f.add_argument("--fresh", action="store_true", help="fail instead of resuming a run in --out")
+    f.add_argument("--stop-after", type=int, default=None, help="end after N epochs (resumable)")
+
+    e = sub.add_parser("export", help="export a run to one ONNX file (with parity checks)")
+    e.add_argument("--run", required=True, help="run directory written by `ivs-train fit`")
+    e.add_argument("--out", required=True, help="output .onnx path")
+    e.add_argument(
+        "--reference-frames",
+        type=int,
+        default=1,
+        help="crops to run through onnx.reference (0 = skip; slow on full-size models)",
+    )
+    return p
+
+
+def build_fit_config(a: argparse.Namespace) -> FitConfig:
+    """The FitConfig for parsed ``fit`` arguments (unset options keep the config defaults)."""
+    from train.fit import FitConfig  # noqa: F811  (runtime import; torch loads lazily)
+
+    def pick(**kw: object) -> dict[str, object]:
+        return {k: v for k, v in kw.items() if v is not None}
+
+    pre = replace(PreprocessConfig(), **pick(crop_size=a.crop_size, radius_px=a.radius_px))
+    model = replace(
+        ModelConfig(),
+        members=a.ensemble,
+        crop_size=pre.crop_size,
+        **pick(
+            channels=a.channels, hidden=a.hidden, dropout=a.dropout, first_stride=a.first_stride
+        ),
+    )
+    return FitConfig(
+        data=a.data,
+        out=a.out,
+        model=model,
+        preprocess=pre,
+        augment=AugmentConfig(enabled=not a.no_augment),
+        seed=a.seed,
+        progress=not a.no_progress,
+        resume=not a.fresh,
+        **pick(
+            epochs=a.epochs,
+            batch_size=a.batch_size,
+            lr=a.lr,
+            mu=a.mu,
+            threads=a.threads,
+            val_fraction=a.val_fraction,
+            member_fraction=a.member_fraction,
+            max_steps_per_epoch=a.max_steps,
+            stop_after=a.stop_after,
+        ),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ivs-train`` console script."""
+    a = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if a.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        if a.cmd == "fit":
+            from train.fit import fit
+
+            res = fit(build_fit_config(a))
+            ens = res.final.get("ensemble", {})
+            print(
+                json.dumps(
+                    {
+                        "run": str(res.run_dir),
+                        "wall_s": round(res.wall_s, 1),
+                        "train_s": round(res.train_s, 1),
+                        "complete": res.complete,
+                        "val_ensemble": {
+                            k: ens.get(k)
+                            for k in ("angle_mean_deg", "angle_median_deg", "precision", "recall")
+                        },
+                    }
+                )
+            )
+        elif a.cmd == "export":
+            from train.export import export
+
+            rep = export(a.run, a.out, reference_frames=a.reference_frames)
+            print(
+                json.dumps(
+                    {
+                        "out": str(rep.path),
+                        "members": rep.members,
+                        "ort_max_abs": rep.ort_max_abs,
+                        "reference_max_abs": rep.reference_max_abs,
+                        "parity_frames": rep.parity_frames,
+                        "size_bytes": rep.size_bytes,
+                    }
+                )
+            )
+    except (StoreError, ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
+        log.error("%s", e)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,228 @@
+"""Training data: demos -> preprocessed crops + labels, trajectory-level splits, augmentation.
+
+Demonstrations are read only through ``collect.store.DemoReader`` (see docs/CONTRACTS.md);
+frames are preprocessed with ``deploy.preprocess.preprocess``, the implementation the robot
+uses on live frames, and labelled with :mod:`train.labels` from the encoder positions.
+
+Splits are by trajectory, never by frame: a validation set of trajectories (stratified by
+subtask) that no member sees, and for each ensemble member its own random draw of the remaining
+training trajectories (the paper: each member trains on 150 of 180 trajectories per subtask).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from deploy.preprocess import PreprocessConfig, preprocess
+from train.labels import LAMBDA_MM, NU_MM, extract
+from train.model import SUBTASKS
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "AugmentConfig",
+    "DemoData",
+    "DemoSource",
+    "Split",
+    "augment",
+    "load_demos",
+    "open_store",
+    "split_episodes",
+]
+
+
+class DemoSource(Protocol):
+    """What train needs from a demo store: ``collect.store.DemoReader`` satisfies it."""
+
+    def __len__(self) -> int: ...
+
+    def episode(self, i: int) -> Any: ...
+
+    def fingerprint(self) -> str: ...
+
+
+def open_store(path: str | Path) -> DemoSource:
+    """Open a demo store with the store's own reader (the only way train reads demos)."""
+    from collect.store import DemoReader  # imported here: the splitting/augmentation need no zarr
+
+    return DemoReader(path)
+
+
+@dataclass
+class DemoData:
+    """All frames of the used episodes, preprocessed and labelled, in memory."""
+
+    crops: np.ndarray  # uint8 (N, S, S, 3) preprocessed frames
+    action: np.ndarray  # float32 (N, 2) action labels (mm)
+    term: np.ndarray  # float32 (N,) termination labels
+    moving: np.ndarray  # bool (N,) False where the action is zero by definition
+    subtask: np.ndarray  # int64 (N,) index into SUBTASKS
+    episode: np.ndarray  # int64 (N,) position of the frame's episode in ``episodes``
+    episodes: list[dict[str, Any]] = field(default_factory=list)  # store index, subtask, peg, n
+    fingerprint: str = ""  # the store's fingerprint of its committed content
+
+    def __len__(self) -> int:
+        return int(self.crops.shape[0])
+
+    def frames_of(self, episodes: np.ndarray) -> np.ndarray:
+        """Frame indices belonging to the given episode positions."""
+        return np.flatnonzero(np.isin(self.episode, episodes))
+
+
+def load_demos(
+    source: str | Path | DemoSource,
+    pre: PreprocessConfig,
+    lam: float = LAMBDA_MM,
+    nu: float = NU_MM,
+    only_accepted: bool = True,
+    progress: bool = True,
+) -> DemoData:
+    """Read, preprocess and label every (accepted) episode of a demo store."""
+    reader = open_store(source) if isinstance(source, (str, Path)) else source
+    s = pre.crop_size
+    crops, action, term, moving, subtask, episode = [], [], [], [], [], []
+    episodes: list[dict[str, Any]] = []
+    skipped = 0
+    for i in tqdm(range(len(reader)), desc="load demos", unit="ep", disable=not progress):
+        ep = reader.episode(i)
+        meta, data = ep.meta, ep.data
+        if only_accepted and not bool(meta.get("accepted", True)):
+            skipped += 1
+            continue
+        name = str(meta["subtask"])
+        if name not in SUBTASKS:
+            raise ValueError(f"episode {i}: unknown subtask {name!r} (expected one of {SUBTASKS})")
+        rgb, xy = data["rgb"], np.asarray(data["encoder_xy"], dtype=np.float64)
+        n = int(rgb.shape[0])
+        if n == 0:
+            skipped += 1
+            continue
+        if xy.shape != (n, 2):
+            raise ValueError(f"episode {i}: encoder_xy shape {xy.shape} != ({n}, 2)")
+        center = np.asarray(meta["peg_px"], dtype=np.float64)
+        out = np.empty((n, s, s, 3), dtype=np.uint8)
+        for t in range(n):
+            out[t] = preprocess(np.asarray(rgb[t]), center, pre)
+        lab = extract(xy, lam, nu)
+        pos = len(episodes)
+        episodes.append({"store_index": i, "subtask": name, "peg": int(meta["peg"]), "n": n})
+        crops.append(out)
+        action.append(lab.action)
+        term.append(lab.term)
+        moving.append(lab.moving)
+        subtask.append(np.full(n, SUBTASKS.index(name), dtype=np.int64))
+        episode.append(np.full(n, pos, dtype=np.int64))
+    if not episodes:
+        raise ValueError("the demo store holds no usable episodes")
+    data = DemoData(
+        crops=np.concatenate(crops),
+        action=np.concatenate(action),
+        term=np.concatenate(term),
+        moving=np.concatenate(moving),
+        subtask=np.concatenate(subtask),
+        episode=np.concatenate(episode),
+        episodes=episodes,
+        fingerprint=str(reader.fingerprint()),
+    )
+    log.info(
+        "loaded %d episodes (%d skipped), %d frames, %.0f%% terminal",
+        len(episodes),
+        skipped,
+        len(data),
+        100 * float(data.term.mean()),
+    )
+    return data
+
+
+@dataclass(frozen=True)
+class Split:
+    """Episode positions (into ``DemoData.episodes``) of the validation set and each member."""
+
+    val: np.ndarray  # int64 episode positions no member trains on
+    members: tuple[np.ndarray, ...]  # per member: its training episode positions
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"val": self.val.tolist(), "members": [m.tolist() for m in self.members]}
+
+
+def split_episodes(
+    data: DemoData, members: int, val_fraction: float, member_fraction: float, seed: int
+) -> Split:
+    """Trajectory-level split, stratified by subtask.
+
+    Per subtask, ``round(val_fraction * n)`` episodes go to validation (at least one when the
+    subtask has two or more); each member then draws ``round(member_fraction * n_pool)``
+    (at least one) of the remaining episodes without replacement, independently.
+    """
+    if not 0 <= val_fraction < 1 or not 0 < member_fraction <= 1:
+        raise ValueError(f"bad fractions val={val_fraction} member={member_fraction}")
+    rng = np.random.default_rng([seed, 7919])
+    kinds = np.array([SUBTASKS.index(e["subtask"]) for e in data.episodes])
+    val: list[np.ndarray] = []
+    pools: list[np.ndarray] = []
+    for s in range(len(SUBTASKS)):
+        ids = rng.permutation(np.flatnonzero(kinds == s))
+        if ids.size == 0:
+            continue
+        n_val = int(round(val_fraction * ids.size))
+        if val_fraction > 0 and ids.size >= 2:
+            n_val = max(n_val, 1)
+        n_val = min(n_val, ids.size - 1)
+        val.append(ids[:n_val])
+        pools.append(ids[n_val:])
+    draws = []
+    for _ in range(members):
+        mine = []
+        for pool in pools:
+            n = max(1, int(round(member_fraction * pool.size)))
+            mine.append(np.sort(rng.choice(pool, size=n, replace=False)))
+        draws.append(np.concatenate(mine).astype(np.int64))
+    return Split(val=np.sort(np.concatenate(val)).astype(np.int64), members=tuple(draws))
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Photometric augmentation only: a geometric shift would change what a label means."""
+
+    enabled: bool = True
+    brightness: float = 0.2  # per image gain in [1 - b, 1 + b]
+    contrast: float = 0.2  # per image contrast about the image mean in [1 - c, 1 + c]
+    channel: float = 0.08  # per channel gain in [1 - g, 1 + g] (colour cast)
+    offset: float = 10.0  # per image additive shift in [-o, o] (0..255 scale)
+    noise: float = 4.0  # Gaussian pixel noise, sigma drawn per image in [0, noise]
+
+
+def augment(
+    x: torch.Tensor, cfg: AugmentConfig, background: tuple[int, int, int], gen: torch.Generator
+) -> torch.Tensor:
+    """Photometric augmentation of uint8 crops (..., S, S, 3) -> float32 in [0, 255].
+
+    Pixels that are exactly the background colour (padding, colour-cropped) stay untouched,
+    as they are at deploy time.
+    """
+    xf = x.float()
+    if not cfg.enabled:
+        return xf
+    lead = x.shape[:-3]
+
+    def u(*shape: int, r: float) -> torch.Tensor:
+        return (torch.rand(*lead, *shape, generator=gen) * 2 - 1) * r
+
+    bg = torch.tensor(background, dtype=torch.uint8)
+    keep = (x == bg).all(dim=-1, keepdim=True)
+    mean = xf.mean(dim=(-3, -2, -1), keepdim=True)
+    y = (xf - mean) * (1 + u(1, 1, 1, r=cfg.contrast)) + mean
+    y = y * (1 + u(1, 1, 1, r=cfg.brightness)) * (1 + u(1, 1, 3, r=cfg.channel))
+    y = y + u(1, 1, 1, r=cfg.offset)
+    if cfg.noise > 0:
+        sigma = torch.rand(*lead, 1, 1, 1, generator=gen) * cfg.noise
+        y = y + torch.randn(y.shape, generator=gen) * sigma
+    y = y.clamp_(0, 255)
+    return torch.where(keep, xf, y)

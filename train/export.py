@@ -1,0 +1,233 @@
+"""Export a trained run to one self-describing ONNX file (see docs/CONTRACTS.md).
+
+Graph: ``image`` uint8 (N, S, S, 3) NHWC preprocessed crops and ``subtask`` int64 (N,) in;
+``action`` float32 (K, N, 2) and ``p_term`` float32 (K, N) out, every member batched in one
+graph. ``metadata_props["ivs"]`` holds a JSON document with the preprocessing parameters,
+lambda, nu, omega, kappa, subtask names, member count, data fingerprint and git revision, so
+deploy needs nothing from train.
+
+Checks before the file is (atomically) written: onnxruntime against torch on the run's
+validation crops (max abs difference <= 1e-4), and the graph run once through onnx's reference
+evaluator as an independent implementation.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from safetensors.torch import load_file
+
+from train.checkpoint import atomic_write_bytes
+from train.fit import VAL_SAMPLE, load_run
+from train.model import SUBTASKS, Ensemble
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ExportError", "ExportReport", "export", "export_model", "ivs_metadata"]
+
+FORMAT = "ivs-ensemble"
+FORMAT_VERSION = 1
+OPSET = 17
+RATE_HZ = 10.0
+PARITY_TOL = 1e-4
+
+
+class ExportError(RuntimeError):
+    """The exported graph does not reproduce the torch model."""
+
+
+@dataclass
+class ExportReport:
+    """What :func:`export` checked and wrote."""
+
+    path: Path
+    members: int
+    ort_max_abs: float  # onnxruntime vs torch on the validation crops
+    reference_max_abs: float | None  # onnx.reference vs torch (None if skipped)
+    parity_frames: int
+    metadata: dict[str, Any]
+    size_bytes: int
+
+
+def git_revision(repo: Path | None = None) -> str:
+    """``git rev-parse HEAD`` of the source tree (with ``-dirty`` if tracked files changed)."""
+    repo = repo or Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10
+        )
+        if rev.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(
+            ["git", "diff", "--quiet", "HEAD", "--"], cwd=repo, capture_output=True, timeout=10
+        )
+        return rev.stdout.strip() + ("-dirty" if dirty.returncode == 1 else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def ivs_metadata(
+    members: int,
+    crop_size: int,
+    preprocess: dict[str, Any],
+    lambda_mm: float,
+    nu_mm: float,
+    omega: float,
+    kappa: int,
+    data_fingerprint: str,
+    train: dict[str, Any],
+) -> dict[str, Any]:
+    """The ``metadata_props["ivs"]`` document (docs/CONTRACTS.md, "ONNX ensemble")."""
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "input": {
+            "name": "image",
+            "height": crop_size,
+            "width": crop_size,
+            "channels": 3,
+            "dtype": "uint8",
+            "layout": "NHWC",
+        },
+        "outputs": {
+            "action": "float32 (K, N, 2) mm, robot base frame, length ~ lambda",
+            "p_term": "float32 (K, N) termination probability per member",
+        },
+        "subtask_input": "subtask int64 (N,): index into subtasks",
+        "subtasks": list(SUBTASKS),
+        "members": members,
+        "preprocess": preprocess,
+        "lambda_mm": lambda_mm,
+        "nu_mm": nu_mm,
+        "omega": omega,
+        "kappa": min(kappa, members),
+        "rate_hz": RATE_HZ,
+        "data_fingerprint": data_fingerprint,
+        "git_rev": git_revision(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "train": train,
+    }
+
+
+def export_model(model: Ensemble, metadata: dict[str, Any] | None = None) -> onnx.ModelProto:
+    """Trace ``model`` (eval mode) into an ONNX model with dynamic batch size."""
+    model = model.eval()
+    s = model.cfg.crop_size
+    image = torch.zeros((1, s, s, 3), dtype=torch.uint8)
+    subtask = torch.zeros((1,), dtype=torch.int64)
+    buf = io.BytesIO()
+    with torch.no_grad():
+        torch.onnx.export(
+            model,
+            (image, subtask),
+            buf,
+            input_names=["image", "subtask"],
+            output_names=["action", "p_term"],
+            dynamic_axes={
+                "image": {0: "N"},
+                "subtask": {0: "N"},
+                "action": {1: "N"},
+                "p_term": {1: "N"},
+            },
+            opset_version=OPSET,
+            do_constant_folding=True,
+            dynamo=False,
+        )
+    proto = onnx.load_from_string(buf.getvalue())
+    proto.producer_name = "ivs-train"
+    proto.doc_string = "IVS ensemble: uint8 NHWC crops + subtask -> per-member action, p_term"
+    if metadata is not None:
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = "ivs", json.dumps(metadata, sort_keys=True)
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def _torch_outputs(model: Ensemble, image: np.ndarray, subtask: np.ndarray) -> list[np.ndarray]:
+    with torch.no_grad():
+        a, p = model(torch.from_numpy(image), torch.from_numpy(subtask))
+    return [a.numpy(), p.numpy()]
+
+
+def _max_abs(a: list[np.ndarray], b: list[np.ndarray]) -> float:
+    return max(float(np.max(np.abs(x - y))) if x.size else 0.0 for x, y in zip(a, b, strict=True))
+
+
+def check_parity(
+    proto: onnx.ModelProto,
+    model: Ensemble,
+    image: np.ndarray,
+    subtask: np.ndarray,
+    reference_frames: int = 1,
+) -> tuple[float, float | None]:
+    """Max abs differences: onnxruntime vs torch on all crops, onnx.reference on a few."""
+    data = proto.SerializeToString()
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    got = sess.run(["action", "p_term"], {"image": image, "subtask": subtask})
+    ort_err = _max_abs(got, _torch_outputs(model, image, subtask))
+    ref_err = None
+    if reference_frames > 0:
+        from onnx.reference import ReferenceEvaluator
+
+        n = min(reference_frames, len(image))
+        t0 = time.perf_counter()
+        ref = ReferenceEvaluator(proto).run(None, {"image": image[:n], "subtask": subtask[:n]})
+        ref_err = _max_abs(
+            [np.asarray(r) for r in ref], _torch_outputs(model, image[:n], subtask[:n])
+        )
+        log.info("onnx reference evaluator: %d crop(s) in %.1f s", n, time.perf_counter() - t0)
+    return ort_err, ref_err
+
+
+def export(
+    run_dir: str | Path, out: str | Path, reference_frames: int = 1, tol: float = PARITY_TOL
+) -> ExportReport:
+    """Export the run in ``run_dir`` to ``out`` (ONNX), after the parity checks."""
+    run_dir, out = Path(run_dir), Path(out)
+    model, cfg, meta = load_run(run_dir)
+    last = meta["history"][-1] if meta.get("history") else {}
+    ens = last.get("val", {}).get("ensemble", {})
+    train_info = {
+        "epochs_done": meta["epoch"],
+        "config": {k: v for k, v in meta["config"].items() if k not in ("data", "out")},
+        "model": meta["model"],
+        "val_ensemble": {
+            k: ens.get(k) for k in ("angle_mean_deg", "angle_median_deg", "precision", "recall")
+        },
+        "data_path": meta["config"]["data"],
+    }
+    md = ivs_metadata(
+        members=cfg.members,
+        crop_size=cfg.preprocess.crop_size,
+        preprocess=cfg.preprocess.to_dict(),
+        lambda_mm=cfg.lambda_mm,
+        nu_mm=cfg.nu_mm,
+        omega=cfg.omega,
+        kappa=cfg.kappa,
+        data_fingerprint=meta["data_fingerprint"],
+        train=train_info,
+    )
+    proto = export_model(model, md)
+    sample = load_file(str(run_dir / VAL_SAMPLE))
+    image, subtask = sample["image"].numpy(), sample["subtask"].numpy()
+    ort_err, ref_err = check_parity(proto, model, image, subtask, reference_frames)
+    log.info("parity on %d crops: onnxruntime %.2e, reference %s", len(image), ort_err, ref_err)
+    if not ort_err <= tol:
+        raise ExportError(f"onnxruntime differs from torch by {ort_err:.2e} > {tol:.0e}")
+    if ref_err is not None and not ref_err <= tol:
+        raise ExportError(f"onnx reference evaluator differs from torch by {ref_err:.2e}")
+    data = proto.SerializeToString()
+    atomic_write_bytes(out, data)
+    log.info("wrote %s (%d members, %.1f MB)", out, cfg.members, len(data) / 1e6)
+    return ExportReport(out, cfg.members, ort_err, ref_err, len(image), md, len(data))

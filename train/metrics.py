@@ -1,0 +1,122 @@
+"""Validation metrics per ensemble member and for the ensemble queried as in the paper.
+
+* Action: angle (degrees) between the predicted and the labelled corrective direction, over
+  frames whose label is a real direction (``moving``). The ensemble's action is the mean of the
+  members' actions.
+* Termination: precision and recall of "terminate" against the label phi. A member says
+  terminate when its probability is at least omega; the ensemble when at least kappa members do
+  (paper: omega = 0.7, kappa = 3). With fewer than kappa members, kappa = k is used.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["angle_error_deg", "binary_scores", "ensemble_terminate", "evaluate"]
+
+
+def angle_error_deg(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Unsigned angle in degrees between 2-D vectors ``pred`` and ``target`` (..., 2)."""
+    pred = np.asarray(pred, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    dot = (pred * target).sum(-1)
+    cross = pred[..., 0] * target[..., 1] - pred[..., 1] * target[..., 0]
+    return np.degrees(np.abs(np.arctan2(cross, dot)))
+
+
+def binary_scores(pred: np.ndarray, label: np.ndarray) -> dict[str, Any]:
+    """Precision, recall, F1, accuracy and counts; undefined ratios are None."""
+    pred, label = np.asarray(pred, bool), np.asarray(label, bool)
+    tp = int(np.sum(pred & label))
+    fp = int(np.sum(pred & ~label))
+    fn = int(np.sum(~pred & label))
+    tn = int(np.sum(~pred & ~label))
+    precision = tp / (tp + fp) if tp + fp else None
+    recall = tp / (tp + fn) if tp + fn else None
+    f1 = (
+        2 * precision * recall / (precision + recall)
+        if precision is not None and recall is not None and precision + recall > 0
+        else None
+    )
+    n = tp + fp + fn + tn
+    return {
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+        "accuracy": (tp + tn) / n if n else None,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "tn": tn,
+    }
+
+
+def ensemble_terminate(p_term: np.ndarray, omega: float, kappa: int) -> np.ndarray:
+    """(K, N) member probabilities -> (N,) bool: at least min(kappa, K) members reach omega."""
+    k = p_term.shape[0]
+    return (p_term >= omega).sum(axis=0) >= min(kappa, k)
+
+
+def _action_stats(pred: np.ndarray, target: np.ndarray, moving: np.ndarray) -> dict[str, Any]:
+    err = angle_error_deg(pred[moving], target[moving])
+    mse = float(np.mean(np.sum((pred - target) ** 2, axis=-1))) if len(pred) else None
+    return {
+        "angle_mean_deg": float(err.mean()) if err.size else None,
+        "angle_median_deg": float(np.median(err)) if err.size else None,
+        "angle_within_30deg": float(np.mean(err <= 30.0)) if err.size else None,
+        "action_mse": mse,
+    }
+
+
+def evaluate(
+    action: np.ndarray,
+    p_term: np.ndarray,
+    labels_action: np.ndarray,
+    labels_term: np.ndarray,
+    moving: np.ndarray,
+    subtask: np.ndarray,
+    omega: float,
+    kappa: int,
+    subtask_names: tuple[str, ...] = ("pick", "place"),
+) -> dict[str, Any]:
+    """All validation metrics.
+
+    Args:
+        action: (K, N, 2) predicted actions; p_term: (K, N) termination probabilities.
+        labels_action, labels_term, moving, subtask: (N, 2), (N,), (N,), (N,) labels.
+    """
+    k = action.shape[0]
+    term = labels_term >= 0.5
+    eps = 1e-7
+    members = []
+    for i in range(k):
+        p = np.clip(p_term[i], eps, 1 - eps)
+        bce = float(-np.mean(term * np.log(p) + (~term) * np.log(1 - p))) if len(p) else None
+        m = _action_stats(action[i], labels_action, moving)
+        m.update(binary_scores(p_term[i] >= omega, term))
+        m["bce"] = bce
+        members.append(m)
+    ens_action = action.mean(axis=0)
+    ens_term = ensemble_terminate(p_term, omega, kappa)
+    ens = _action_stats(ens_action, labels_action, moving)
+    ens.update(binary_scores(ens_term, term))
+    per_subtask = {}
+    for s, name in enumerate(subtask_names):
+        sel = subtask == s
+        if not sel.any():
+            continue
+        d = _action_stats(ens_action[sel], labels_action[sel], moving[sel])
+        d.update(binary_scores(ens_term[sel], term[sel]))
+        d["frames"] = int(sel.sum())
+        per_subtask[name] = d
+    return {
+        "frames": int(len(labels_term)),
+        "positive_fraction": float(term.mean()) if len(term) else None,
+        "omega": float(omega),
+        "kappa": int(min(kappa, k)),
+        "members": members,
+        "ensemble": ens,
+        "ensemble_by_subtask": per_subtask,
+    }
