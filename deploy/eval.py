@@ -126,6 +126,11 @@ def tip_error_stats(probes: list[dict]) -> dict:
 def correction_stats(trials: list[TrialResult]) -> dict:
     """Per subtask: mean corrective updates, time, distance and number of timeouts."""
     out: dict = {}
+    cycles = [s.correction["cycle_p50_ms"] for t in trials for tr in t.transfers
+              for s in tr.subtasks if s.correction and s.correction.get("cycle_p50_ms")]
+    if cycles:
+        # 1 / wall time of one capture-preprocess-infer-command cycle (median over corrections).
+        out["update_hz_max"] = 1e3 / float(np.median(cycles))
     for kind in ("pick", "place"):
         cs = [s.correction for t in trials for tr in t.transfers for s in tr.subtasks
               if s.kind == kind and s.correction]

@@ -1,0 +1,46 @@
+"""IVS in the trial runner: the visual-servo correction between approach and completion."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from .onnx_policy import OnnxEnsemble
+from .servo import ServoConfig, VisualServo
+
+log = logging.getLogger(__name__)
+
+_SERVO_KEYS = {f for f in ServoConfig.__dataclass_fields__}
+
+
+def load_policy(model: str, ensemble_size: int | None = None, threads: int = 1,
+                omega: float | None = None, kappa: int | None = None) -> OnnxEnsemble:
+    return OnnxEnsemble(model, members=ensemble_size, threads=threads, omega=omega, kappa=kappa)
+
+
+def make_ivs_corrector(cfg: Any, session: Any):
+    """A trial-runner corrector that runs the ensemble's visual servo on ``session``.
+
+    ``cfg`` is an ``EvalConfig``: model path, ensemble size, and ``extra`` overrides
+    (omega, kappa and any ``ServoConfig`` field).
+    """
+    extra = dict(cfg.extra or {})
+    policy = load_policy(cfg.model, cfg.ensemble_size, threads=int(extra.pop("threads", 1)),
+                         omega=extra.pop("omega", None), kappa=extra.pop("kappa", None))
+    servo_over = {k: v for k, v in extra.items() if k in _SERVO_KEYS}
+    servo = VisualServo(policy, clock=session.clock, cfg=ServoConfig(record_trace=False,
+                                                                      **servo_over))
+    servo.check(session.camera.read().rgb.shape)
+
+    def corrector(kind: str, peg: int, peg_xy: np.ndarray) -> dict:
+        center_px = session.camera.world_to_pixel(np.asarray(peg_xy, dtype=float))
+        res = servo.correct(session.robot, session.camera, center_px, kind)
+        d = res.to_dict()
+        return {"status": d["status"], "updates": d["updates"], "time_s": d["time_s"],
+                "distance_mm": d["distance_mm"], "faults": d["faults"],
+                "cycle_p50_ms": d["timing"]["cycle"]["p50_ms"],
+                "net_mm": float(np.hypot(res.end.x - res.start.x, res.end.y - res.start.y))}
+
+    return corrector
