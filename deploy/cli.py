@@ -1,8 +1,8 @@
 """``ivs-deploy``: evaluate policies in the simulator and serve the robot-PC daemon.
 
-    ivs-deploy eval --policy uncal --instrument A --trials 50 --seed 0 --json out.json
-    ivs-deploy eval --policy ivs --model ivs.onnx --instrument B --trials 30 --seed 7000
-    ivs-deploy serve --backend sim|dvrk --model ivs.onnx
+ivs-deploy eval --policy uncal --instrument A --trials 50 --seed 0 --json out.json
+ivs-deploy eval --policy ivs --model ivs.onnx --instrument B --trials 30 --seed 7000
+ivs-deploy serve --backend sim|dvrk --model ivs.onnx
 """
 
 from __future__ import annotations
@@ -17,26 +17,44 @@ from .eval import EvalConfig, evaluate, write_json
 
 def _print_table(s: dict) -> None:
     rows = [
-        ("policy", s["policy"]), ("instrument", s["instrument"]), ("trials", s["trials"]),
-        ("pick success", f"{100 * s['pick_success_rate']:.1f} % "
-                         f"({s['picks_succeeded']}/{s['picks_attempted']})"),
-        ("place success", f"{100 * s['place_success_rate']:.1f} % "
-                          f"({s['places_succeeded']}/{s['places_attempted']})"),
-        ("transfer success", f"{100 * s['transfer_success_rate']:.1f} % "
-                             f"({s['transfers_succeeded']}/{s['transfers_attempted']})"),
+        ("policy", s["policy"]),
+        ("instrument", s["instrument"]),
+        ("trials", s["trials"]),
+        (
+            "pick success",
+            f"{100 * s['pick_success_rate']:.1f} % ({s['picks_succeeded']}/{s['picks_attempted']})",
+        ),
+        (
+            "place success",
+            f"{100 * s['place_success_rate']:.1f} % "
+            f"({s['places_succeeded']}/{s['places_attempted']})",
+        ),
+        (
+            "transfer success",
+            f"{100 * s['transfer_success_rate']:.1f} % "
+            f"({s['transfers_succeeded']}/{s['transfers_attempted']})",
+        ),
         ("mean transfer time", f"{s['mean_transfer_time_s']:.2f} s"),
         ("sim / wall time", f"{s['sim_time_s']:.0f} s / {s['wall_time_s']:.1f} s"),
     ]
     te = s.get("tip_error", {}).get("all")
     if te:
-        rows.append(("tip error after approach",
-                     f"mean {te['mean_mm']:.2f} mm, p95 {te['p95_mm']:.2f}, max {te['max_mm']:.2f}"))
+        rows.append(
+            (
+                "tip error after approach",
+                f"mean {te['mean_mm']:.2f} mm, p95 {te['p95_mm']:.2f}, max {te['max_mm']:.2f}",
+            )
+        )
     for kind in ("pick", "place"):
         c = s.get(kind)
         if c:
-            rows.append((f"{kind} correction",
-                         f"{c['mean_updates']:.1f} updates, {c['mean_correction_time_s']:.2f} s, "
-                         f"{c['mean_correction_distance_mm']:.2f} mm, {c['correction_timeouts']} timeouts"))
+            rows.append(
+                (
+                    f"{kind} correction",
+                    f"{c['mean_updates']:.1f} updates, {c['mean_correction_time_s']:.2f} s, "
+                    f"{c['mean_correction_distance_mm']:.2f} mm, {c['correction_timeouts']} timeouts",
+                )
+            )
     if "update_hz_max" in s:
         rows.append(("update_hz_max", f"{s['update_hz_max']:.1f} Hz"))
     w = max(len(r[0]) for r in rows)
@@ -50,9 +68,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         extra["omega"] = args.omega
     if args.kappa is not None:
         extra["kappa"] = args.kappa
-    cfg = EvalConfig(policy=args.policy, instrument=args.instrument, trials=args.trials,
-                     seed=args.seed, workers=args.workers, model=args.model,
-                     ensemble_size=args.ensemble_size, calibration=args.calibration, extra=extra)
+    cfg = EvalConfig(
+        policy=args.policy,
+        instrument=args.instrument,
+        trials=args.trials,
+        seed=args.seed,
+        workers=args.workers,
+        model=args.model,
+        ensemble_size=args.ensemble_size,
+        calibration=args.calibration,
+        extra=extra,
+    )
     if cfg.policy == "ivs" and not cfg.model:
         print("ivs-deploy: --policy ivs needs --model MODEL.onnx", file=sys.stderr)
         return 2
@@ -68,9 +94,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    ap = argparse.ArgumentParser(prog="ivs-deploy", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    ap = argparse.ArgumentParser(
+        prog="ivs-deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("eval", help="run N peg-transfer trials in the simulator")
     e.add_argument("--policy", choices=["uncal", "ivs", "cal"], default="uncal")
@@ -102,4 +131,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
-

@@ -49,8 +49,9 @@ def wrap_half_turn(a: float) -> float:
     return (a + math.pi / 2) % math.pi - math.pi / 2
 
 
-def plan_pick(block_id: int, x: float, y: float, yaw: float,
-              preferred_roll: float = 0.0) -> PickPlan:
+def plan_pick(
+    block_id: int, x: float, y: float, yaw: float, preferred_roll: float = 0.0
+) -> PickPlan:
     """Choose the wall whose jaw roll is closest to ``preferred_roll``."""
     best = None
     for i in range(N_WALLS):
@@ -70,8 +71,13 @@ Compensator = Callable[[Pose], Pose]
 class CoarsePolicy:
     """Open-loop motions tracked through the encoders."""
 
-    def __init__(self, robot: Robot, clock: Clock, cfg: CoarseConfig | None = None,
-                 compensate: Compensator | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        clock: Clock,
+        cfg: CoarseConfig | None = None,
+        compensate: Compensator | None = None,
+    ) -> None:
         self.robot = robot
         self.clock = clock
         self.cfg = cfg or CoarseConfig()

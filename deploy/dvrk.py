@@ -34,13 +34,15 @@ ROS 2 forks the bare value.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -114,6 +116,36 @@ class DvrkConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"DvrkConfig.{name} must be positive, got {v!r}")
+
+
+def _tupled(value: Any) -> Any:
+    return tuple(_tupled(v) for v in value) if isinstance(value, list) else value
+
+
+def dvrk_config_from_dict(d: dict[str, Any], where: str = "dvrk config") -> DvrkConfig:
+    """A ``DvrkConfig`` from a dict (e.g. parsed TOML); errors name ``where`` and the field."""
+    names = {f.name for f in fields(DvrkConfig)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(names)}")
+    try:
+        return DvrkConfig(**{k: _tupled(v) for k, v in d.items()})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from e
+
+
+def load_dvrk_config(path: str | Path) -> DvrkConfig:
+    """Read a ``DvrkConfig`` from a TOML file (fields as in the dataclass)."""
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        tomllib = importlib.import_module("tomli")
+    p = Path(path)
+    try:
+        d = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{p}: not valid TOML ({e})") from e
+    return dvrk_config_from_dict(d, where=str(p))
 
 
 def import_dvrk_modules() -> SimpleNamespace:
@@ -480,3 +512,40 @@ class DvrkRobot:
             x, y = (np.array([cur.x, cur.y]) + d * (cfg.max_move_mm / n)).tolist()
             log.warning("move of %.1f mm shortened to %.1f mm", n, cfg.max_move_mm)
         return Pose(float(x), float(y), float(roll))
+
+
+# --- the hardware backend for the CLI -------------------------------------------------------
+
+
+def add_hardware_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Options for ``--backend dvrk``: the arm and its camera (for ``ivs-deploy serve``)."""
+    g = parser.add_argument_group("dVRK backend")
+    g.add_argument("--dvrk-config", default=None, help="TOML with DvrkConfig fields (frame map)")
+    g.add_argument("--arm", default=None, help="dVRK arm name (overrides the config; PSM1)")
+    g.add_argument("--camera", choices=["opencv", "ros"], default="opencv", help="camera kind")
+    g.add_argument("--camera-source", default="0", help="OpenCV device index, file or URL")
+    g.add_argument("--camera-topic", default=None, help="sensor_msgs/Image topic (--camera ros)")
+    g.add_argument("--camera-config", default=None, help="TOML/JSON with the world->pixel affine")
+    return parser
+
+
+def hardware_from_args(args: argparse.Namespace, clock: Any = None) -> tuple[DvrkRobot, Any]:
+    """Build (not connect) the dVRK robot and its camera from ``add_hardware_args`` options."""
+    from deploy.camera import CameraConfig, OpenCVCamera, RosImageCamera, load_camera_config
+
+    cfg = load_dvrk_config(args.dvrk_config) if args.dvrk_config else DvrkConfig()
+    if args.arm:
+        cfg = dvrk_config_from_dict(
+            {**{f.name: getattr(cfg, f.name) for f in fields(cfg)}, "arm": args.arm}
+        )
+    cam_cfg = load_camera_config(args.camera_config) if args.camera_config else CameraConfig()
+    if args.camera == "ros":
+        if not args.camera_topic:
+            raise ValueError("--camera ros needs --camera-topic")
+        camera: Any = RosImageCamera(args.camera_topic, cam_cfg, clock)
+    else:
+        src: int | str = (
+            int(args.camera_source) if args.camera_source.isdigit() else args.camera_source
+        )
+        camera = OpenCVCamera(src, cam_cfg, clock)
+    return DvrkRobot(cfg), camera

@@ -63,9 +63,13 @@ def run_one_trial(cfg: EvalConfig, seed: int) -> tuple[TrialResult, list[dict]]:
 
     def corrector(kind: str, peg: int, peg_xy: np.ndarray):
         if cfg.probe_tip_error:
-            probes.append({"kind": kind, "error_mm": judge.tip_error().tolist(),
-                           "cmd": [session.robot.commanded_pose().x,
-                                   session.robot.commanded_pose().y]})
+            probes.append(
+                {
+                    "kind": kind,
+                    "error_mm": judge.tip_error().tolist(),
+                    "cmd": [session.robot.commanded_pose().x, session.robot.commanded_pose().y],
+                }
+            )
         return inner(kind, peg, peg_xy) if inner else None
 
     trial = run_trial(coarse, session.clock, session.perceive, session.referee, seed, corrector)
@@ -103,8 +107,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
     if bar:
         bar.close()
     trials = [r[0] for r in results]
-    summary = summarize(cfg.policy, Path(cfg.instrument).stem, cfg.seed, trials,
-                        time.perf_counter() - t0)
+    summary = summarize(
+        cfg.policy, Path(cfg.instrument).stem, cfg.seed, trials, time.perf_counter() - t0
+    )
     probes = [p for r in results for p in r[1]]
     if probes:
         summary["tip_error"] = tip_error_stats(probes)
@@ -118,22 +123,36 @@ def tip_error_stats(probes: list[dict]) -> dict:
     for kind in ("pick", "place", "all"):
         e = np.array([np.hypot(*p["error_mm"]) for p in probes if kind in ("all", p["kind"])])
         if len(e):
-            out[kind] = {"n": int(len(e)), "mean_mm": float(e.mean()),
-                         "p95_mm": float(np.percentile(e, 95)), "max_mm": float(e.max())}
+            out[kind] = {
+                "n": int(len(e)),
+                "mean_mm": float(e.mean()),
+                "p95_mm": float(np.percentile(e, 95)),
+                "max_mm": float(e.max()),
+            }
     return out
 
 
 def correction_stats(trials: list[TrialResult]) -> dict:
     """Per subtask: mean corrective updates, time, distance and number of timeouts."""
     out: dict = {}
-    cycles = [s.correction["cycle_p50_ms"] for t in trials for tr in t.transfers
-              for s in tr.subtasks if s.correction and s.correction.get("cycle_p50_ms")]
+    cycles = [
+        s.correction["cycle_p50_ms"]
+        for t in trials
+        for tr in t.transfers
+        for s in tr.subtasks
+        if s.correction and s.correction.get("cycle_p50_ms")
+    ]
     if cycles:
         # 1 / wall time of one capture-preprocess-infer-command cycle (median over corrections).
         out["update_hz_max"] = 1e3 / float(np.median(cycles))
     for kind in ("pick", "place"):
-        cs = [s.correction for t in trials for tr in t.transfers for s in tr.subtasks
-              if s.kind == kind and s.correction]
+        cs = [
+            s.correction
+            for t in trials
+            for tr in t.transfers
+            for s in tr.subtasks
+            if s.kind == kind and s.correction
+        ]
         if not cs:
             continue
         out[kind] = {

@@ -15,8 +15,13 @@ log = logging.getLogger(__name__)
 _SERVO_KEYS = {f for f in ServoConfig.__dataclass_fields__}
 
 
-def load_policy(model: str, ensemble_size: int | None = None, threads: int = 1,
-                omega: float | None = None, kappa: int | None = None) -> OnnxEnsemble:
+def load_policy(
+    model: str,
+    ensemble_size: int | None = None,
+    threads: int = 1,
+    omega: float | None = None,
+    kappa: int | None = None,
+) -> OnnxEnsemble:
     return OnnxEnsemble(model, members=ensemble_size, threads=threads, omega=omega, kappa=kappa)
 
 
@@ -27,20 +32,31 @@ def make_ivs_corrector(cfg: Any, session: Any):
     (omega, kappa and any ``ServoConfig`` field).
     """
     extra = dict(cfg.extra or {})
-    policy = load_policy(cfg.model, cfg.ensemble_size, threads=int(extra.pop("threads", 1)),
-                         omega=extra.pop("omega", None), kappa=extra.pop("kappa", None))
+    policy = load_policy(
+        cfg.model,
+        cfg.ensemble_size,
+        threads=int(extra.pop("threads", 1)),
+        omega=extra.pop("omega", None),
+        kappa=extra.pop("kappa", None),
+    )
     servo_over = {k: v for k, v in extra.items() if k in _SERVO_KEYS}
-    servo = VisualServo(policy, clock=session.clock, cfg=ServoConfig(record_trace=False,
-                                                                      **servo_over))
+    servo = VisualServo(
+        policy, clock=session.clock, cfg=ServoConfig(record_trace=False, **servo_over)
+    )
     servo.check(session.camera.read().rgb.shape)
 
     def corrector(kind: str, peg: int, peg_xy: np.ndarray) -> dict:
         center_px = session.camera.world_to_pixel(np.asarray(peg_xy, dtype=float))
         res = servo.correct(session.robot, session.camera, center_px, kind)
         d = res.to_dict()
-        return {"status": d["status"], "updates": d["updates"], "time_s": d["time_s"],
-                "distance_mm": d["distance_mm"], "faults": d["faults"],
-                "cycle_p50_ms": d["timing"]["cycle"]["p50_ms"],
-                "net_mm": float(np.hypot(res.end.x - res.start.x, res.end.y - res.start.y))}
+        return {
+            "status": d["status"],
+            "updates": d["updates"],
+            "time_s": d["time_s"],
+            "distance_mm": d["distance_mm"],
+            "faults": d["faults"],
+            "cycle_p50_ms": d["timing"]["cycle"]["p50_ms"],
+            "net_mm": float(np.hypot(res.end.x - res.start.x, res.end.y - res.start.y)),
+        }
 
     return corrector

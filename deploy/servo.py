@@ -244,6 +244,7 @@ class _Correction:
         self.step_clips = 0
         self.radius_clips = 0
         self.consecutive_faults = 0
+        self.last_fault: str | None = None
         self.last_seq: int | None = None
         self.start = robot.commanded_pose()
         self.approach = self.start.xy()
@@ -278,7 +279,9 @@ class _Correction:
                     break
                 if self.consecutive_faults >= cfg.max_consecutive_faults:
                     outcome = "fault"
-                    error = f"{self.consecutive_faults} faulty ticks in a row"
+                    error = (
+                        f"{self.consecutive_faults} faulty ticks in a row (last: {self.last_fault})"
+                    )
                     break
                 with self.timer.cycle():
                     ended = self._tick(now)
@@ -363,6 +366,7 @@ class _Correction:
     def _hold(self, kind: str, now: float, seq: int | None = None) -> None:
         self.faults[kind] += 1
         self.consecutive_faults += 1
+        self.last_fault = kind
         self.robot.hold()
         log.warning(
             "correction hold: %s at t=%.3f (%d in a row)", kind, now, self.consecutive_faults

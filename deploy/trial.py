@@ -74,13 +74,23 @@ class TrialResult:
     sim_time_s: float
 
     def to_dict(self) -> dict:
-        return {"seed": self.seed, "sim_time_s": self.sim_time_s,
-                "transfers": [asdict(t) | {"success": t.success} for t in self.transfers]}
+        return {
+            "seed": self.seed,
+            "sim_time_s": self.sim_time_s,
+            "transfers": [asdict(t) | {"success": t.success} for t in self.transfers],
+        }
 
 
-def run_transfer(coarse: CoarsePolicy, clock: Clock, perceive: Callable[[], Observation],
-                 referee: Referee, block_id: int, src_peg: int, dst_peg: int,
-                 corrector: Corrector | None = None) -> TransferRecord:
+def run_transfer(
+    coarse: CoarsePolicy,
+    clock: Clock,
+    perceive: Callable[[], Observation],
+    referee: Referee,
+    block_id: int,
+    src_peg: int,
+    dst_peg: int,
+    corrector: Corrector | None = None,
+) -> TransferRecord:
     """Pick ``block_id`` from ``src_peg`` and place it on ``dst_peg``."""
     t0 = clock.now()
     obs = perceive()
@@ -106,9 +116,15 @@ def run_transfer(coarse: CoarsePolicy, clock: Clock, perceive: Callable[[], Obse
     return rec
 
 
-def run_trial(coarse: CoarsePolicy, clock: Clock, perceive: Callable[[], Observation],
-              referee: Referee, seed: int, corrector: Corrector | None = None,
-              on_transfer: Callable[[TransferRecord], None] | None = None) -> TrialResult:
+def run_trial(
+    coarse: CoarsePolicy,
+    clock: Clock,
+    perceive: Callable[[], Observation],
+    referee: Referee,
+    seed: int,
+    corrector: Corrector | None = None,
+    on_transfer: Callable[[TransferRecord], None] | None = None,
+) -> TrialResult:
     """One full trial on a scene whose blocks start on the left pegs (block i on left peg i)."""
     t_start = clock.now()
     obs = perceive()
@@ -132,8 +148,9 @@ def run_trial(coarse: CoarsePolicy, clock: Clock, perceive: Callable[[], Observa
     return TrialResult(seed, transfers, clock.now() - t_start)
 
 
-def summarize(policy: str, instrument: str, seed: int, trials: list[TrialResult],
-              wall_time_s: float) -> dict:
+def summarize(
+    policy: str, instrument: str, seed: int, trials: list[TrialResult], wall_time_s: float
+) -> dict:
     """The JSON fields of ``ivs-deploy eval`` (rates as fractions, times in seconds)."""
     picks = [s for t in trials for tr in t.transfers for s in tr.subtasks if s.kind == "pick"]
     places = [s for t in trials for tr in t.transfers for s in tr.subtasks if s.kind == "place"]

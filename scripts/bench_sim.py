@@ -39,8 +39,13 @@ def trial_ratio(fps: float | None, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     tr = run_trial(coarse, clock, s.perceive, s.referee, seed)
     wall = time.perf_counter() - t0
-    return {"fps": fps, "sim_s": tr.sim_time_s, "wall_s": wall, "ratio": tr.sim_time_s / wall,
-            "frames": getattr(clock, "frames", 0)}
+    return {
+        "fps": fps,
+        "sim_s": tr.sim_time_s,
+        "wall_s": wall,
+        "ratio": tr.sim_time_s / wall,
+        "frames": getattr(clock, "frames", 0),
+    }
 
 
 def main() -> None:

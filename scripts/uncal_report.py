@@ -36,7 +36,9 @@ def direction_dependence(instrument: str, seed: int, n: int = 40) -> dict:
             w.robot.move_to(Pose(x, y, 0.0))
             w.clock.sleep(2.0)
             errs[side].append(float(w.judge.tip_error()[0]))
-    out = {k: {"mean_x_mm": float(np.mean(v)), "std_x_mm": float(np.std(v))} for k, v in errs.items()}
+    out = {
+        k: {"mean_x_mm": float(np.mean(v)), "std_x_mm": float(np.std(v))} for k, v in errs.items()
+    }
     out["reversal_jump_mm"] = out["from_left"]["mean_x_mm"] - out["from_right"]["mean_x_mm"]
     return out
 
@@ -50,8 +52,9 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
     for inst in ("A", "B", "C", "ideal"):
-        s, _ = evaluate(EvalConfig(policy="uncal", instrument=inst, trials=args.trials,
-                                   seed=args.seed))
+        s, _ = evaluate(
+            EvalConfig(policy="uncal", instrument=inst, trials=args.trials, seed=args.seed)
+        )
         s["direction"] = direction_dependence(inst, args.seed)
         results[inst] = s
     lines = [

@@ -22,7 +22,23 @@ from .world import (
 )
 
 __all__ = [
-    "PEGS_MM", "BlockObs", "BlockState", "CameraModel", "Frame", "InstrumentProfile", "Judge",
-    "Look", "PegWorld", "Perception", "Pose", "ProfileError", "SimCamera", "SimClock",
-    "SimConfig", "SimRobot", "Stage", "load_profile", "shipped_profiles",
+    "PEGS_MM",
+    "BlockObs",
+    "BlockState",
+    "CameraModel",
+    "Frame",
+    "InstrumentProfile",
+    "Judge",
+    "Look",
+    "PegWorld",
+    "Perception",
+    "Pose",
+    "ProfileError",
+    "SimCamera",
+    "SimClock",
+    "SimConfig",
+    "SimRobot",
+    "Stage",
+    "load_profile",
+    "shipped_profiles",
 ]

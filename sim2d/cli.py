@@ -1,8 +1,8 @@
 """``ivs-sim``: look at and benchmark the simulator.
 
-    ivs-sim snapshot --instrument A --seed 0 --out scene.png
-    ivs-sim bench [--json OUT]
-    ivs-sim profiles
+ivs-sim snapshot --instrument A --seed 0 --out scene.png
+ivs-sim bench [--json OUT]
+ivs-sim profiles
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def bench(seconds: float = 20.0) -> dict:
         w.step()
     steps_per_s = n / (time.perf_counter() - t0)
     times = []
-    for i in range(300):
+    for _i in range(300):
         w.step_to(w.t + 1 / 30)
         t1 = time.perf_counter()
         w.render()
@@ -58,8 +58,9 @@ def bench(seconds: float = 20.0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ivs-sim", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="ivs-sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("snapshot", help="write a picture of a scene")
     s.add_argument("--instrument", default="A", help="profile name or TOML path")
@@ -89,4 +90,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
-

@@ -73,8 +73,10 @@ def wrap_half_turn(angle: float) -> float:
 def block_vertices(x: float, y: float, yaw: float) -> np.ndarray:
     """The triangle's three corners (3, 2). At yaw 0 one corner points along +y."""
     angles = yaw + math.pi / 2 + np.arange(3) * 2 * math.pi / 3
-    return np.stack([x + BLOCK_CIRCUMRADIUS_MM * np.cos(angles),
-                     y + BLOCK_CIRCUMRADIUS_MM * np.sin(angles)], axis=1)
+    return np.stack(
+        [x + BLOCK_CIRCUMRADIUS_MM * np.cos(angles), y + BLOCK_CIRCUMRADIUS_MM * np.sin(angles)],
+        axis=1,
+    )
 
 
 def wall_normals(yaw: float) -> np.ndarray:
@@ -89,14 +91,16 @@ def grasp_points(x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray
     angle, wrapped to a half turn.
     """
     normals = wall_normals(yaw)
-    pts = np.stack([x + GRASP_RADIUS_MM * np.cos(normals),
-                    y + GRASP_RADIUS_MM * np.sin(normals)], axis=1)
+    pts = np.stack(
+        [x + GRASP_RADIUS_MM * np.cos(normals), y + GRASP_RADIUS_MM * np.sin(normals)], axis=1
+    )
     rolls = np.array([wrap_half_turn(a) for a in normals])
     return pts, rolls
 
 
-def grasp_error(tip_xy: np.ndarray, block_xy: np.ndarray, block_yaw: float,
-                wall: int) -> tuple[float, float]:
+def grasp_error(
+    tip_xy: np.ndarray, block_xy: np.ndarray, block_yaw: float, wall: int
+) -> tuple[float, float]:
     """(normal, along) offset of the tip from grasp point ``wall`` in the wall's frame (mm)."""
     normal = wall_normals(block_yaw)[wall]
     pts, _ = grasp_points(float(block_xy[0]), float(block_xy[1]), block_yaw)
@@ -106,15 +110,19 @@ def grasp_error(tip_xy: np.ndarray, block_xy: np.ndarray, block_yaw: float,
     return float(d @ n), float(d @ t)
 
 
-def pick_ok(tip_xy: np.ndarray, tip_roll: float, block_xy: np.ndarray,
-            block_yaw: float) -> int | None:
+def pick_ok(
+    tip_xy: np.ndarray, tip_roll: float, block_xy: np.ndarray, block_yaw: float
+) -> int | None:
     """The wall the closing jaws would grasp, or None if they would miss every wall."""
     _, rolls = grasp_points(float(block_xy[0]), float(block_xy[1]), block_yaw)
     for wall in range(3):
         dn, dt = grasp_error(tip_xy, block_xy, block_yaw, wall)
         droll = abs(wrap_half_turn(tip_roll - rolls[wall]))
-        if abs(dn) <= PICK_TOL_NORMAL_MM and abs(dt) <= PICK_TOL_ALONG_MM and \
-                droll <= PICK_TOL_ROLL_RAD:
+        if (
+            abs(dn) <= PICK_TOL_NORMAL_MM
+            and abs(dt) <= PICK_TOL_ALONG_MM
+            and droll <= PICK_TOL_ROLL_RAD
+        ):
             return wall
     return None
 
@@ -136,7 +144,8 @@ def place_outcome(hole_xy: np.ndarray, block_yaw: float, peg_xy: np.ndarray) -> 
         return "on_peg"
     tri = block_vertices(float(hole_xy[0]), float(hole_xy[1]), block_yaw)
     if d < BLOCK_CIRCUMRADIUS_MM + PEG_RADIUS_MM and (
-        point_in_triangle(np.asarray(peg_xy, dtype=float), tri) or d < BLOCK_INRADIUS_MM + PEG_RADIUS_MM
+        point_in_triangle(np.asarray(peg_xy, dtype=float), tri)
+        or d < BLOCK_INRADIUS_MM + PEG_RADIUS_MM
     ):
         return "on_peg_top"
     return "on_board"
@@ -161,9 +170,12 @@ def triangles_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
-def random_block_yaws(rng: np.random.Generator, pegs: tuple[int, ...] | list[int],
-                      occupied: dict[int, float] | None = None,
-                      tries: int = 200) -> dict[int, float]:
+def random_block_yaws(
+    rng: np.random.Generator,
+    pegs: tuple[int, ...] | list[int],
+    occupied: dict[int, float] | None = None,
+    tries: int = 200,
+) -> dict[int, float]:
     """Random yaws for blocks on ``pegs`` such that no two blocks (nor any block already on
     ``occupied`` pegs) overlap. Yaw is drawn uniformly over the triangle's 120 deg symmetry."""
     placed: dict[int, float] = dict(occupied or {})

@@ -61,8 +61,9 @@ class Segment:
 class Instrument:
     """Setpoint, static cable effects and the pymunk chain of one instrument."""
 
-    def __init__(self, profile: InstrumentProfile, rng: np.random.Generator,
-                 pose: tuple[float, float, float]) -> None:
+    def __init__(
+        self, profile: InstrumentProfile, rng: np.random.Generator, pose: tuple[float, float, float]
+    ) -> None:
         self.profile = profile
         self.rng = rng
         self.dt = 1.0 / PHYSICS_HZ
@@ -73,10 +74,18 @@ class Instrument:
         self.node = pymunk.Body(NODE_MASS, math.inf)
         self.tip = pymunk.Body(TIP_MASS, math.inf)
         # A slide joint of max length 0 is a pin: the ideal instrument has no dead band.
-        self.dead_band = pymunk.SlideJoint(self.motor, self.node, (0, 0), (0, 0), 0.0,
-                                           profile.dead_band_mm)
-        self.cable = pymunk.DampedSpring(self.node, self.tip, (0, 0), (0, 0), 0.0, k * TIP_MASS,
-                                         2.0 * DAMPING_RATIO * math.sqrt(k * TIP_MASS) * TIP_MASS)
+        self.dead_band = pymunk.SlideJoint(
+            self.motor, self.node, (0, 0), (0, 0), 0.0, profile.dead_band_mm
+        )
+        self.cable = pymunk.DampedSpring(
+            self.node,
+            self.tip,
+            (0, 0),
+            (0, 0),
+            0.0,
+            k * TIP_MASS,
+            2.0 * DAMPING_RATIO * math.sqrt(k * TIP_MASS) * TIP_MASS,
+        )
         self.friction = pymunk.PivotJoint(self.space.static_body, self.tip, (0, 0), (0, 0))
         self.friction.max_bias = 0.0
         self.friction.max_force = profile.friction_lag_mm * k * TIP_MASS
@@ -107,8 +116,9 @@ class Instrument:
             body.velocity = (0.0, 0.0)
         self.space.reindex_shapes_for_body(self.tip) if self.tip.shapes else None
 
-    def move(self, goal: tuple[float, float, float], speed: float, roll_speed: float,
-             t: float) -> None:
+    def move(
+        self, goal: tuple[float, float, float], speed: float, roll_speed: float, t: float
+    ) -> None:
         """Start a min-jerk move of the setpoint from where it is now to ``goal``."""
         start = self.setpoint.copy()
         goal_a = np.array(goal, dtype=float)
@@ -117,9 +127,11 @@ class Instrument:
         # A min-jerk profile peaks at 1.875x its mean speed; size it so the mean is ``speed``.
         duration = max(dist / speed, droll / roll_speed, 0.0)
         weight = min(1.0, dist / self.profile.noise_len_mm)
-        noise_goal = self.noise + weight * (
-            self.rng.normal(0.0, self.profile.noise_mm, 2) - self.noise
-        ) if self.profile.noise_mm > 0 else np.zeros(2)
+        noise_goal = (
+            self.noise + weight * (self.rng.normal(0.0, self.profile.noise_mm, 2) - self.noise)
+            if self.profile.noise_mm > 0
+            else np.zeros(2)
+        )
         self.segment = Segment(start, goal_a, t, duration, self.noise.copy(), noise_goal)
 
     def hold(self) -> None:

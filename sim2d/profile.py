@@ -115,7 +115,9 @@ def parse_profile(text: str, path: str = "<string>") -> InstrumentProfile:
         raise ProfileError(f"{path}: not valid TOML: {e}") from e
     unknown_tables = set(doc) - {"instrument"}
     if unknown_tables:
-        raise ProfileError(f"{path}: unknown table(s) {sorted(unknown_tables)}; expected [instrument]")
+        raise ProfileError(
+            f"{path}: unknown table(s) {sorted(unknown_tables)}; expected [instrument]"
+        )
     table = doc.get("instrument")
     if not isinstance(table, dict):
         raise ProfileError(f"{path}: missing [instrument] table")

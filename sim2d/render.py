@@ -102,8 +102,9 @@ class Renderer:
         self.background = self._draw_background()
         self._static_key: tuple | None = None
         self._static = self.background
-        self._noise_bank = self._make_noise(np.random.default_rng(
-            int(abs(look.light_angle) * 1e6) % (2**32)))
+        self._noise_bank = self._make_noise(
+            np.random.default_rng(int(abs(look.light_angle) * 1e6) % (2**32))
+        )
 
     # --- helpers ------------------------------------------------------------------------------
     def c(self, rgb: tuple[int, int, int], shadow: bool = False) -> tuple[int, int, int]:
@@ -129,10 +130,18 @@ class Renderer:
     def _poly(self, img: np.ndarray, pts_mm: np.ndarray, color: tuple[int, int, int]) -> None:
         cv2.fillPoly(img, [self.px(pts_mm)], color, cv2.LINE_AA, SUBPIX)
 
-    def _circle(self, img: np.ndarray, xy: np.ndarray, radius_mm: float,
-                color: tuple[int, int, int], thickness: int = -1) -> None:
+    def _circle(
+        self,
+        img: np.ndarray,
+        xy: np.ndarray,
+        radius_mm: float,
+        color: tuple[int, int, int],
+        thickness: int = -1,
+    ) -> None:
         p = self.px(xy)
-        cv2.circle(img, (int(p[0]), int(p[1])), self.r(radius_mm), color, thickness, cv2.LINE_AA, SUBPIX)
+        cv2.circle(
+            img, (int(p[0]), int(p[1])), self.r(radius_mm), color, thickness, cv2.LINE_AA, SUBPIX
+        )
 
     def _make_noise(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         h, w = self.cam.height + 16, self.cam.width + 16
@@ -143,7 +152,9 @@ class Renderer:
     def _draw_background(self) -> np.ndarray:
         img = np.empty((self.cam.height, self.cam.width, 3), np.uint8)
         img[:] = self.c(BOARD_EDGE, shadow=True)
-        board = np.array([[0, 0], [g.BOARD_W_MM, 0], [g.BOARD_W_MM, g.BOARD_H_MM], [0, g.BOARD_H_MM]])
+        board = np.array(
+            [[0, 0], [g.BOARD_W_MM, 0], [g.BOARD_W_MM, g.BOARD_H_MM], [0, g.BOARD_H_MM]]
+        )
         self._poly(img, board, self.c(BOARD))
         for peg in g.PEGS_MM:  # tall pegs cast long shadows
             for k in np.linspace(0.0, 6.0, 7):
@@ -168,10 +179,17 @@ class Renderer:
             if np.hypot(*(peg - centre)) < g.BLOCK_HOLE_RADIUS_MM + g.PEG_RADIUS_MM:
                 self._circle(img, peg, g.PEG_RADIUS_MM, self.c(PEG_RIM))
                 self._circle(img, peg, g.PEG_RADIUS_MM * 0.8, self.c(PEG_TOP))
-        self._circle(img, centre, g.BLOCK_HOLE_RADIUS_MM, self.c(BLOCK_EDGE), thickness=self.r(0.25) // _SCALE or 1)
+        self._circle(
+            img,
+            centre,
+            g.BLOCK_HOLE_RADIUS_MM,
+            self.c(BLOCK_EDGE),
+            thickness=self.r(0.25) // _SCALE or 1,
+        )
 
-    def _draw_tool(self, img: np.ndarray, x: float, y: float, roll: float, height: float,
-                   jaw: float) -> None:
+    def _draw_tool(
+        self, img: np.ndarray, x: float, y: float, roll: float, height: float, jaw: float
+    ) -> None:
         tip = np.array([x, y])
         lift = 3.0 + 10.0 * (1.0 - height)  # shadow offset grows with height above the board
         n = np.array([math.cos(roll), math.sin(roll)])  # jaws open along n
@@ -184,10 +202,16 @@ class Renderer:
         fingers = []
         for sgn in (-1.0, 1.0):
             c = tip + sgn * spread * n
-            fingers.append(np.array([c + JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
-                                     c - JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
-                                     c - JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
-                                     c + JAW_W_MM / 2 * n - JAW_L_MM / 2 * t]))
+            fingers.append(
+                np.array(
+                    [
+                        c + JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
+                        c - JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
+                        c - JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
+                        c + JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
+                    ]
+                )
+            )
         for poly in [shaft, *fingers]:  # shadows first
             self._poly(img, poly + self.light * lift, self.c(BOARD, True))
         for f in fingers:
@@ -195,13 +219,20 @@ class Renderer:
             self._poly(img, tip + (f - tip) * 0.92, self.c(JAW))
         self._circle(img, wrist, SHAFT_WIDTH_MM / 2, self.c(SHAFT_EDGE))
         self._poly(img, shaft, self.c(SHAFT_EDGE))
-        inner = np.array([wrist + side * 0.7, far + side * 0.7, far - side * 0.7, wrist - side * 0.7])
+        inner = np.array(
+            [wrist + side * 0.7, far + side * 0.7, far - side * 0.7, wrist - side * 0.7]
+        )
         self._poly(img, inner, self.c(SHAFT))
         self._circle(img, wrist, SHAFT_WIDTH_MM / 2 * 0.7, self.c(SHAFT))
 
-    def render(self, blocks: list[tuple[float, float, float, str]],
-               tip: tuple[float, float, float], height: float, jaw: float,
-               noise_seed: int = 0) -> np.ndarray:
+    def render(
+        self,
+        blocks: list[tuple[float, float, float, str]],
+        tip: tuple[float, float, float],
+        height: float,
+        jaw: float,
+        noise_seed: int = 0,
+    ) -> np.ndarray:
         """One RGB frame (H, W, 3) uint8."""
         held = [b for b in blocks if b[3] == "in_jaws"]
         resting = tuple(b for b in blocks if b[3] != "in_jaws" and -20 < b[0] < 130)
@@ -218,6 +249,6 @@ class Renderer:
             pos, neg = self._noise_bank
             oy, ox = (noise_seed * 7) % 16, (noise_seed * 13) % 16
             h, w = self.cam.height, self.cam.width
-            cv2.add(img, pos[oy:oy + h, ox:ox + w], dst=img)
-            cv2.subtract(img, neg[15 - oy:15 - oy + h, 15 - ox:15 - ox + w], dst=img)
+            cv2.add(img, pos[oy : oy + h, ox : ox + w], dst=img)
+            cv2.subtract(img, neg[15 - oy : 15 - oy + h, 15 - ox : 15 - ox + w], dst=img)
         return img

@@ -127,8 +127,13 @@ class _Actuator:
 class PegWorld:
     """The simulated FLS peg-transfer scene with one instrument."""
 
-    def __init__(self, instrument: str | InstrumentProfile = "A", seed: int = 0,
-                 config: SimConfig | None = None, render: bool = True) -> None:
+    def __init__(
+        self,
+        instrument: str | InstrumentProfile = "A",
+        seed: int = 0,
+        config: SimConfig | None = None,
+        render: bool = True,
+    ) -> None:
         self.profile = load_profile(instrument)
         self.config = config or SimConfig()
         self.camera_model = CameraModel()
@@ -201,7 +206,9 @@ class PegWorld:
                 rel = g.rot(-roll) @ (np.array([b.x, b.y]) - tip)
                 self.grip = _Grip(b.block_id, rel, b.yaw - roll)
                 b.state, b.peg_id = "in_jaws", None
-                self.events.append({"t": self.t, "event": "grasp", "block": b.block_id, "wall": wall})
+                self.events.append(
+                    {"t": self.t, "event": "grasp", "block": b.block_id, "wall": wall}
+                )
                 return
         self.events.append({"t": self.t, "event": "grasp_missed"})
 
@@ -220,8 +227,9 @@ class PegWorld:
         if outcome == "on_peg":  # the peg centres the block as it slides down
             b.x, b.y = (float(v) for v in g.PEGS_MM[peg])
         self.grip = None
-        self.events.append({"t": self.t, "event": "drop", "block": b.block_id, "outcome": outcome,
-                            "peg": peg})
+        self.events.append(
+            {"t": self.t, "event": "drop", "block": b.block_id, "outcome": outcome, "peg": peg}
+        )
 
     def _update_held_block(self) -> None:
         if self.grip is None:
@@ -242,12 +250,15 @@ class PegWorld:
         pegs = g.PEGS_MM + r.normal(0, c.perception_sigma_mm, g.PEGS_MM.shape)
         obs = []
         for b in self.block_states():
-            obs.append(BlockObs(
-                b.block_id, b.peg_id,
-                b.x + float(r.normal(0, c.perception_sigma_mm)),
-                b.y + float(r.normal(0, c.perception_sigma_mm)),
-                b.yaw + math.radians(float(r.normal(0, c.perception_yaw_sigma_deg))),
-            ))
+            obs.append(
+                BlockObs(
+                    b.block_id,
+                    b.peg_id,
+                    b.x + float(r.normal(0, c.perception_sigma_mm)),
+                    b.y + float(r.normal(0, c.perception_sigma_mm)),
+                    b.yaw + math.radians(float(r.normal(0, c.perception_yaw_sigma_deg))),
+                )
+            )
         return Perception(pegs, obs)
 
     def render(self) -> np.ndarray:
@@ -259,7 +270,8 @@ class PegWorld:
         return self.renderer.render(
             blocks=[(b.x, b.y, b.yaw, b.state) for b in blocks],
             tip=(float(tip[0]), float(tip[1]), float(sp[2])),
-            height=self.height.value, jaw=self.jaw.value,
+            height=self.height.value,
+            jaw=self.jaw.value,
             noise_seed=self._step_count,
         )
 
@@ -302,8 +314,11 @@ class SimRobot:
     def clip(self, pose: Pose) -> Pose:
         x0, x1, y0, y1 = self._w.config.workspace_mm
         lim = self._w.config.roll_limit_rad
-        return Pose(float(np.clip(pose.x, x0, x1)), float(np.clip(pose.y, y0, y1)),
-                    float(np.clip(pose.roll, -lim, lim)))
+        return Pose(
+            float(np.clip(pose.x, x0, x1)),
+            float(np.clip(pose.y, y0, y1)),
+            float(np.clip(pose.roll, -lim, lim)),
+        )
 
     def move_to(self, pose, speed: float | None = None) -> Pose:
         """Start moving the setpoint to ``pose`` (any object with x, y, roll). Non-blocking.
@@ -316,7 +331,9 @@ class SimRobot:
         applied = self.clip(Pose(*vals))
         c = self._w.config
         v = c.speed_mm_s if speed is None else float(np.clip(speed, 0.1, c.max_speed_mm_s))
-        self._w.instrument.move((applied.x, applied.y, applied.roll), v, c.roll_speed_rad_s, self._w.t)
+        self._w.instrument.move(
+            (applied.x, applied.y, applied.roll), v, c.roll_speed_rad_s, self._w.t
+        )
         return applied
 
     def set_height(self, down: bool) -> None:
@@ -420,8 +437,10 @@ class Stage:
         """Replace all blocks: {peg_id: yaw}. Releases anything held."""
         w = self._w
         w.grip = None
-        w.blocks = [BlockState(i, float(g.PEGS_MM[p][0]), float(g.PEGS_MM[p][1]), float(y),
-                               "on_peg", p) for i, (p, y) in enumerate(sorted(blocks.items()))]
+        w.blocks = [
+            BlockState(i, float(g.PEGS_MM[p][0]), float(g.PEGS_MM[p][1]), float(y), "on_peg", p)
+            for i, (p, y) in enumerate(sorted(blocks.items()))
+        ]
 
     def teleport_tool(self, pose: Pose, down: bool = False, jaw_open: bool = True) -> None:
         """Put the tool at ``pose`` at rest, with no motion history."""
@@ -431,8 +450,9 @@ class Stage:
         w.jaw.value = w.jaw.target = 1.0 if jaw_open else 0.0
         w._update_held_block()
 
-    def put_in_jaws(self, block_id: int, grasp_error_mm: tuple[float, float] = (0.0, 0.0),
-                    wall: int = 0) -> None:
+    def put_in_jaws(
+        self, block_id: int, grasp_error_mm: tuple[float, float] = (0.0, 0.0), wall: int = 0
+    ) -> None:
         """Close the jaws on ``block_id`` at the tool's true tip, grasped at ``wall`` with the
         given (normal, along) error, as a successful pick would leave it."""
         w = self._w
@@ -447,7 +467,13 @@ class Stage:
         tip = w.instrument.tip_xy()
         grasp_pt = tip - grasp_error_mm[0] * n - grasp_error_mm[1] * t
         centre = grasp_pt - g.GRASP_RADIUS_MM * n
-        b.x, b.y, b.yaw, b.state, b.peg_id = float(centre[0]), float(centre[1]), yaw, "in_jaws", None
+        b.x, b.y, b.yaw, b.state, b.peg_id = (
+            float(centre[0]),
+            float(centre[1]),
+            yaw,
+            "in_jaws",
+            None,
+        )
         w.grip = _Grip(block_id, g.rot(-roll) @ (centre - tip), yaw - roll)
         w.jaw.value = w.jaw.target = 0.0
 

@@ -44,8 +44,13 @@ def test_ideal_instrument_has_no_error():
 
 
 def test_static_effects_follow_the_profile():
-    p = dataclasses.replace(load_profile("ideal"), name="st", static_offset_mm=(1.0, -0.5),
-                            roll_offset_mm=1.0, roll_offset_phase_deg=0.0)
+    p = dataclasses.replace(
+        load_profile("ideal"),
+        name="st",
+        static_offset_mm=(1.0, -0.5),
+        roll_offset_mm=1.0,
+        roll_offset_phase_deg=0.0,
+    )
     w = PegWorld(p, seed=0, render=False)
     e0 = _settle_error(w, Pose(50.7, 31.5, 0.0))
     e90 = _settle_error(w, Pose(50.7, 31.5, math.pi / 2))
@@ -90,8 +95,11 @@ def _grasp_at(offset_normal, offset_along, instrument="ideal"):
     target = pts[0] + offset_normal * n + offset_along * t
     w.robot.move_to(Pose(float(target[0]), float(target[1]), float(rolls[0])))
     w.clock.sleep(6)
-    for action in (lambda: w.robot.set_height(True), lambda: w.robot.set_jaw(False),
-                   lambda: w.robot.set_height(False)):
+    for action in (
+        lambda: w.robot.set_height(True),
+        lambda: w.robot.set_jaw(False),
+        lambda: w.robot.set_height(False),
+    ):
         action()
         w.clock.sleep(1.0)
     return w
@@ -153,8 +161,9 @@ def test_camera_frame_and_mapping():
     uv = w.camera.world_to_pixel(g.PEGS_MM)
     assert np.all(uv[:, 0] > 0) and np.all(uv[:, 0] < f.rgb.shape[1])
     assert np.all(uv[:, 1] > 0) and np.all(uv[:, 1] < f.rgb.shape[0])
-    ppm = np.linalg.norm(w.camera.world_to_pixel(np.array([10.0, 0])) -
-                         w.camera.world_to_pixel(np.array([0.0, 0])))
+    ppm = np.linalg.norm(
+        w.camera.world_to_pixel(np.array([10.0, 0])) - w.camera.world_to_pixel(np.array([0.0, 0]))
+    )
     assert ppm == pytest.approx(75.0)
     w.clock.sleep(0.2)
     f2 = w.camera.read()

@@ -7,16 +7,30 @@ import pytest
 from deploy.cli import main as deploy_main
 from deploy.eval import EvalConfig, evaluate
 
-FIELDS = (
-    "policy instrument trials seed picks_attempted picks_succeeded places_attempted "
-    "places_succeeded transfers_attempted transfers_succeeded pick_success_rate "
-    "place_success_rate transfer_success_rate mean_transfer_time_s sim_time_s wall_time_s"
-).split()
+FIELDS = [
+    "policy",
+    "instrument",
+    "trials",
+    "seed",
+    "picks_attempted",
+    "picks_succeeded",
+    "places_attempted",
+    "places_succeeded",
+    "transfers_attempted",
+    "transfers_succeeded",
+    "pick_success_rate",
+    "place_success_rate",
+    "transfer_success_rate",
+    "mean_transfer_time_s",
+    "sim_time_s",
+    "wall_time_s",
+]
 
 
 def test_ideal_instrument_never_fails():
-    s, trials = evaluate(EvalConfig(instrument="ideal", trials=2, seed=11, workers=1),
-                         progress=False)
+    s, trials = evaluate(
+        EvalConfig(instrument="ideal", trials=2, seed=11, workers=1), progress=False
+    )
     assert s["transfers_attempted"] == 24 and s["transfer_success_rate"] == 1.0
     assert 5.0 < s["mean_transfer_time_s"] < 12.0  # the paper's range (UNCAL 8.7 s)
     assert s["tip_error"]["all"]["max_mm"] < 0.1
@@ -33,8 +47,24 @@ def test_a_failed_transfer_shortens_the_trial():
 
 def test_eval_cli_writes_the_json(tmp_path):
     out = tmp_path / "u.json"
-    rc = deploy_main(["eval", "--policy", "uncal", "--instrument", "A", "--trials", "2",
-                      "--seed", "5", "--json", str(out), "--quiet", "--workers", "1"])
+    rc = deploy_main(
+        [
+            "eval",
+            "--policy",
+            "uncal",
+            "--instrument",
+            "A",
+            "--trials",
+            "2",
+            "--seed",
+            "5",
+            "--json",
+            str(out),
+            "--quiet",
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 0
     s = json.loads(out.read_text())
     for f in FIELDS:
@@ -57,6 +87,8 @@ def test_ivs_needs_a_model(capsys):
 
 @pytest.mark.parametrize("bad", ["no_such_profile", "/nonexistent/x.toml"])
 def test_unknown_instrument_is_a_clear_error(bad, capsys):
-    assert deploy_main(["eval", "--instrument", bad, "--trials", "1", "--quiet",
-                        "--workers", "1"]) == 2
+    assert (
+        deploy_main(["eval", "--instrument", bad, "--trials", "1", "--quiet", "--workers", "1"])
+        == 2
+    )
     assert "no instrument profile" in capsys.readouterr().err
