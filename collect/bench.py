@@ -25,9 +25,9 @@ CANDIDATES = [
     ("lz4", 5, 0),
     ("lz4", 5, 2),
     ("zstd", 1, 0),
-    ("zstd", 1, 1),
     ("zstd", 1, 2),
-    ("zstd", 3, 0),
+    ("zstd", 2, 0),
+    ("zstd", 2, 2),
     ("zstd", 3, 2),
 ]
 """(cname, clevel, shuffle) with shuffle 0 = none, 1 = byte, 2 = bit."""

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from collect.lock import read_holder
+from collect.operators import TerminalError
 from collect.schema import SUBTASKS, StoreError
 from collect.store import DemoReader, check_store, store_size_bytes
 
@@ -154,7 +155,100 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_RECORDING_PARSERS: list[Callable[[Any], None]] = []
+def _protocol_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--out", required=True, help="demo store to create or resume")
+    s.add_argument("--instrument", default="A", help="profile name (A, B, C) or TOML path")
+    s.add_argument("--reps", type=int, default=15, help="demonstrations per peg and subtask")
+    s.add_argument("--seed", type=int, default=0, help="base seed of the scenes")
+    s.add_argument("--pegs", default="0-11", help="target pegs, e.g. 0-11 or 0,3,7")
+    s.add_argument("--subtasks", default="pick,place")
+
+
+def _pegs(text: str) -> tuple[int, ...]:
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += range(int(lo), int(hi or lo) + 1)
+    return tuple(out)
+
+
+def _protocol(a: argparse.Namespace) -> Any:
+    from collect.protocol import ProtocolConfig
+
+    return ProtocolConfig(
+        reps=a.reps, seed=a.seed, pegs=_pegs(a.pegs), subtasks=tuple(a.subtasks.split(","))
+    )
+
+
+def cmd_sim(a: argparse.Namespace) -> int:
+    from collect.record import SimRecordConfig, record_sim
+
+    cfg = SimRecordConfig(
+        out=Path(a.out), instrument=a.instrument, protocol=_protocol(a), durable=a.durable,
+        progress=not a.no_progress,
+    )  # fmt: skip
+    summary = record_sim(cfg)
+    if a.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(summary.pop("progress"))
+        print(json.dumps(summary, indent=2))
+    return 0 if summary["session"]["complete"] else 1
+
+
+def cmd_teleop(a: argparse.Namespace) -> int:
+    from collect.record import TeleopConfig, record_teleop
+
+    dvrk = None
+    if a.backend == "dvrk":
+        import dataclasses
+
+        from collect.dvrk_backend import DvrkRecorderConfig, _default_dvrk
+
+        dvrk = DvrkRecorderConfig(
+            instrument=a.instrument, dvrk=dataclasses.replace(_default_dvrk(), arm=a.arm)
+        )
+    cfg = TeleopConfig(
+        out=Path(a.out), backend=a.backend, instrument=a.instrument, protocol=_protocol(a),
+        user=a.user, step_mm=a.step, view_png=Path(a.view) if a.view else None, dvrk=dvrk,
+        camera=a.camera, camera_config=Path(a.camera_config) if a.camera_config else None,
+    )  # fmt: skip
+    try:
+        summary = record_teleop(cfg)
+    except RuntimeError as e:  # the dVRK or camera would not connect: say so, no traceback
+        if type(e).__name__ in ("DvrkError", "CameraError"):
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        raise
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _add_sim(sub: Any) -> None:
+    s = sub.add_parser("sim", help="the whole protocol on the simulator, scripted supervisor")
+    _protocol_args(s)
+    s.add_argument("--durable", action="store_true", help="fsync every commit")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--json", action="store_true", help="only the JSON summary on stdout")
+    s.set_defaults(func=cmd_sim)
+
+
+def _add_teleop(sub: Any) -> None:
+    s = sub.add_parser("teleop", help="interactive recording (keyboard on sim, console on dVRK)")
+    s.add_argument("--backend", choices=("sim", "dvrk"), default="sim")
+    _protocol_args(s)
+    s.add_argument("--user", default=None, help="operator name stored with each demo")
+    s.add_argument("--step", type=float, default=0.5, help="sim: mm per key press")
+    s.add_argument(
+        "--view", default="ivs-view.png", help="sim: PNG with the newest frame ('' none)"
+    )
+    s.add_argument("--arm", default="PSM1", help="dvrk: arm name")
+    s.add_argument("--camera", default="opencv:0", help="dvrk: opencv:<device|url> or ros:<topic>")
+    s.add_argument("--camera-config", default=None, help="dvrk: TOML/JSON with the affine")
+    s.set_defaults(func=cmd_teleop)
+
+
+_RECORDING_PARSERS: list[Callable[[Any], None]] = [_add_sim, _add_teleop]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -164,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
-    except StoreError as e:
+    except (StoreError, TerminalError, ImportError) as e:  # ImportError: a missing backend
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -91,9 +91,14 @@ class WriterLock:
     def held(self) -> bool:
         return self._fd is not None
 
-    def acquire(self) -> None:
-        """Take the lock or raise `StoreLockedError` saying who holds it."""
-        for _ in range(10):
+    def acquire(self, patience_s: float = 0.25) -> None:
+        """Take the lock or raise `StoreLockedError` saying who holds it.
+
+        A lock held for less than ``patience_s`` (a reader peeking with `read_holder`) is waited
+        out rather than reported.
+        """
+        deadline = time.monotonic() + patience_s
+        for _ in range(1000):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             try:
@@ -101,9 +106,12 @@ class WriterLock:
             except OSError as e:
                 holder = _read(fd)
                 os.close(fd)
-                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    raise StoreLockedError(self._locked_message(holder)) from None
-                raise
+                if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise
+                if time.monotonic() < deadline:
+                    time.sleep(0.02)
+                    continue
+                raise StoreLockedError(self._locked_message(holder)) from None
             # The file may have been unlinked by a releasing holder between open and flock.
             try:
                 same = os.path.samestat(os.fstat(fd), os.stat(self.path))

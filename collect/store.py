@@ -65,8 +65,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-RGB_CODEC = numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.NOSHUFFLE)
-"""Images: zstd level 1, no shuffle (bit/byte shuffle only cost ratio on noisy uint8 frames)."""
+RGB_CODEC = numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.BITSHUFFLE)
+"""Images: zstd level 1 with bitshuffle, one frame per chunk (measured: docs/FORMAT.md)."""
 NUMERIC_CODEC = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.SHUFFLE)
 """Everything else: tiny arrays, byte shuffle groups the float exponents."""
 DATA_CHUNK_ROWS = 4096  # frames per chunk for non-image data arrays
@@ -156,14 +156,16 @@ def _inspect(root: zarr.Group, path: Path, *, check_chunks: bool = True) -> _Ins
     insp.errors += validate_attrs(attrs)
     if insp.errors:
         return insp  # wrong layout or version: nothing else can be trusted
-    meta = _arrays(root, "meta")
-    data = _arrays(root, "data")
-    insp.ends_array = meta.pop("episode_ends", None)
-    insp.meta, insp.data = meta, data
-    if insp.ends_array is None:
+    # The commit record first: arrays listed after it can only be longer (a concurrent writer
+    # appends data before ends), which reads as a torn tail, never as a truncation.
+    try:
+        ends_arr = root["meta/episode_ends"]
+    except KeyError:
+        ends_arr = None
+    if not isinstance(ends_arr, zarr.Array):
         insp.errors.append("missing meta/episode_ends (the commit record)")
         return insp
-    ends_arr = insp.ends_array
+    insp.ends_array = ends_arr
     if ends_arr.ndim != 1 or ends_arr.dtype != np.int64:
         insp.errors.append(
             f"meta/episode_ends must be int64 1-D, is {ends_arr.dtype} {ends_arr.shape}"
@@ -188,6 +190,8 @@ def _inspect(root: zarr.Group, path: Path, *, check_chunks: bool = True) -> _Ins
         )
         return insp
     insp.ends = ends
+    insp.meta = {k: a for k, a in _arrays(root, "meta").items() if k != "episode_ends"}
+    insp.data = _arrays(root, "data")
     _check_meta(insp, path, check_chunks)
     _check_data(insp, path, check_chunks)
     partial = [p for p in path.rglob("*.partial")]
@@ -389,8 +393,11 @@ class DemoReader:
         if insp.errors:
             more = f" (and {len(insp.errors) - 1} more problem(s))" if len(insp.errors) > 1 else ""
             raise StoreError(f"{self.path}: {insp.errors[0]}{more}")
-        for w in insp.warnings:
-            log.warning("%s: %s", self.path, w)
+        if insp.warnings:
+            more = f" (+{len(insp.warnings) - 1} more)" if len(insp.warnings) > 1 else ""
+            log.warning("%s: %s%s", self.path, insp.warnings[0], more)
+            for w in insp.warnings[1:]:
+                log.debug("%s: %s", self.path, w)
         self._insp = insp
         self.attrs: dict[str, Any] = insp.attrs
         self.episode_ends: np.ndarray = insp.ends.copy()
@@ -520,6 +527,8 @@ def _create(path: Path, attrs: Mapping[str, Any] | None) -> None:
     problems = validate_attrs(full)
     if problems:
         raise StoreError(f"cannot create {path}: " + "; ".join(problems))
+    for stale in path.parent.glob(f".{path.name}.*.creating"):  # a creator killed earlier
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.creating")
     try:
         root = zarr.open_group(LocalStore(tmp), mode="w-", zarr_format=2)
@@ -651,13 +660,18 @@ class DemoWriter:
 
     def _trim(self, n: int, total: int) -> None:
         """Cut every array back to the last committed episode and drop temp files."""
+        torn = max([0, *(a.shape[0] - total for a in self._data.values())])
+        log.warning(
+            "%s: trimming the torn tail of an interrupted writer back to episode %d"
+            " (%d uncommitted frames dropped)", self.path, n, torn,
+        )  # fmt: skip
         for name, arr in [*self._data.items()]:
             if arr.shape[0] > total:
-                log.warning("trimming data/%s from %d to %d frames", name, arr.shape[0], total)
+                log.debug("trimming data/%s from %d to %d frames", name, arr.shape[0], total)
                 arr.resize((total, *arr.shape[1:]))
         for name, arr in [*self._meta_arrays.items(), ("episode_ends", self._ends_array)]:
             if arr.shape[0] > n:
-                log.warning("trimming meta/%s from %d to %d rows", name, arr.shape[0], n)
+                log.debug("trimming meta/%s from %d to %d rows", name, arr.shape[0], n)
                 arr.resize((n, *arr.shape[1:]))
         for tmp in self.path.rglob("*.partial"):
             with contextlib.suppress(FileNotFoundError):

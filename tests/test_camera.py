@@ -145,8 +145,16 @@ def test_servo_holds_on_a_slow_playback_camera() -> None:
         def query(self, crop, subtask):
             return vote(np.tile([0.1, 0.0], (4, 1)), np.zeros(4), 0.7, 3)
 
-    res = run_correction(Robot(), cam, Pol(), lambda r, c: r, (0, 0), "pick", clock=clock,
-                         cfg=ServoConfig(time_limit_s=1.0))  # fmt: skip
+    res = run_correction(
+        Robot(),
+        cam,
+        Pol(),
+        lambda r, c: r,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(time_limit_s=1.0),
+    )
     assert res.faults["stale_frame"] == 5 and res.updates == 5 and Robot.moves == 5
 
 
@@ -236,8 +244,9 @@ def msg(data: np.ndarray, encoding: str, pad: int = 0) -> SimpleNamespace:
     c = 1 if data.ndim == 2 else data.shape[2]
     rows = np.zeros((h, w * c + pad), np.uint8)
     rows[:, : w * c] = data.reshape(h, w * c)
-    return SimpleNamespace(height=h, width=w, step=w * c + pad, encoding=encoding,
-                           data=rows.tobytes())  # fmt: skip
+    return SimpleNamespace(
+        height=h, width=w, step=w * c + pad, encoding=encoding, data=rows.tobytes()
+    )
 
 
 def test_image_msg_conversion() -> None:

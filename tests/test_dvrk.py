@@ -260,9 +260,11 @@ def test_mapping_round_trip(x, y, roll, angle, mirror, ox, oy, tool_yaw, roll_of
     c, s = math.cos(angle), math.sin(angle)
     axes = ((c, -s), (s, c)) if not mirror else ((c, s), (s, -c))
     cfg = DvrkConfig(
-        origin_m=(ox, oy), axes=axes, tool_rpy0=(math.pi, 0.0, tool_yaw),
+        origin_m=(ox, oy),
+        axes=axes,
+        tool_rpy0=(math.pi, 0.0, tool_yaw),
         roll_offset_rad=roll_offset,
-    )  # fmt: skip
+    )
     m = PsmMapping(cfg, kdl)
     frame = m.to_psm(x, y, roll, -0.1)
     pose, z = m.from_psm(frame)
@@ -312,8 +314,9 @@ def test_correction_loop_drives_the_adapter(convention: str) -> None:
     from deploy.interfaces import Frame as CamFrame
 
     clock = StepClock(5.0)
-    fake = FakeDvrk(convention, initial_frame=start_frame(), time_fn=clock.now,
-                    sleep_fn=clock.advance)  # fmt: skip
+    fake = FakeDvrk(
+        convention, initial_frame=start_frame(), time_fn=clock.now, sleep_fn=clock.advance
+    )
     robot = DvrkRobot(CFG, modules=fake, threaded=False, time_fn=clock.now)
     clock.robot = robot
     robot.connect()
@@ -336,9 +339,53 @@ def test_correction_loop_drives_the_adapter(convention: str) -> None:
             p = 0.9 if n < 0.3 else 0.1
             return vote(np.tile(d / max(n, 1e-9), (4, 1)), np.full(4, p), 0.7, 3)
 
-    res = run_correction(robot, Cam(), Pol(), lambda rgb, c: rgb, (0, 0), "pick", clock=clock,
-                         cfg=ServoConfig(step_mm=0.5))  # fmt: skip
+    res = run_correction(
+        robot,
+        Cam(),
+        Pol(),
+        lambda rgb, c: rgb,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(step_mm=0.5),
+    )
     assert res.outcome == "terminated"
     assert np.linalg.norm(robot.commanded_pose().xy() - goal) < 0.3
     assert fake.psm.servo_jumps == 0 and fake.psm.commands("move_cp") == []
     robot.disconnect()
+
+
+# --- config files and CLI ---------------------------------------------------------------------
+
+
+def test_load_dvrk_config(tmp_path) -> None:
+    from deploy.dvrk import load_dvrk_config
+
+    p = tmp_path / "psm.toml"
+    p.write_text(
+        'arm = "PSM2"\norigin_m = [0.01, -0.02]\naxes = [[0.0, -1.0], [1.0, 0.0]]\n'
+        "z_grasp_m = -0.12\n"
+    )
+    cfg = load_dvrk_config(p)
+    assert cfg.arm == "PSM2" and cfg.origin_m == (0.01, -0.02) and cfg.axes[0] == (0.0, -1.0)
+    p.write_text("arm = 'PSM1'\nspeed = 3\n")
+    with pytest.raises(ValueError, match=r"psm.toml: unknown field\(s\) \['speed'\]"):
+        load_dvrk_config(p)
+    p.write_text("axes = [[2.0, 0.0], [0.0, 1.0]]\n")
+    with pytest.raises(ValueError, match="psm.toml: DvrkConfig.axes must be an orthonormal"):
+        load_dvrk_config(p)
+
+
+def test_hardware_from_args(tmp_path) -> None:
+    import argparse
+
+    from deploy.camera import OpenCVCamera, RosImageCamera
+    from deploy.dvrk import add_hardware_args, hardware_from_args
+
+    parser = add_hardware_args(argparse.ArgumentParser())
+    robot, cam = hardware_from_args(parser.parse_args(["--arm", "PSM3"]))
+    assert robot.cfg.arm == "PSM3" and isinstance(cam, OpenCVCamera) and cam.source == 0
+    args = parser.parse_args(["--camera", "ros", "--camera-topic", "/zivid/color/image_color"])
+    assert isinstance(hardware_from_args(args)[1], RosImageCamera)
+    with pytest.raises(ValueError, match="--camera-topic"):
+        hardware_from_args(parser.parse_args(["--camera", "ros"]))

@@ -181,8 +181,9 @@ def test_cable_offset_is_corrected_by_vision_not_encoders() -> None:
 
 def test_terminate_on_first_tick_commands_nothing() -> None:
     clock, robot, cam = setup()
-    res = run_correction(robot, cam, const_policy((1, 0), p=0.9), identity_pre, (0, 0), "pick",
-                         clock=clock)  # fmt: skip
+    res = run_correction(
+        robot, cam, const_policy((1, 0), p=0.9), identity_pre, (0, 0), "pick", clock=clock
+    )
     assert res.outcome == "terminated" and res.updates == 0 and res.time_s == 0.0
     assert robot.moves == []
 
@@ -203,8 +204,16 @@ def test_config_defaults_come_from_policy_metadata() -> None:
 def test_rate_follows_config() -> None:
     clock, robot, cam = setup()
     pol = const_policy((0, 0))
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock,
-                         cfg=ServoConfig(rate_hz=20.0, time_limit_s=1.0))  # fmt: skip
+    res = run_correction(
+        robot,
+        cam,
+        pol,
+        identity_pre,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(rate_hz=20.0, time_limit_s=1.0),
+    )
     assert res.outcome == "timeout" and pol.queries == 20
 
 
@@ -214,8 +223,9 @@ def test_rate_follows_config() -> None:
 def test_radius_limit_never_left() -> None:
     clock, robot, cam = setup()
     cfg = ServoConfig(radius_mm=3.0, time_limit_s=1.5)
-    res = run_correction(robot, cam, const_policy((1, 0.2)), identity_pre, (0, 0), "pick",
-                         clock=clock, cfg=cfg)  # fmt: skip
+    res = run_correction(
+        robot, cam, const_policy((1, 0.2)), identity_pre, (0, 0), "pick", clock=clock, cfg=cfg
+    )
     assert res.outcome == "timeout"
     assert res.radius_clips > 0
     for _, pose, _ in robot.moves:
@@ -226,22 +236,39 @@ def test_radius_limit_never_left() -> None:
 def test_step_clip() -> None:
     clock, robot, cam = setup()
     cfg = ServoConfig(normalize_step=False, max_step_mm=0.8, time_limit_s=0.3)
-    res = run_correction(robot, cam, const_policy((5.0, 0.0)), identity_pre, (0, 0), "pick",
-                         clock=clock, cfg=cfg)  # fmt: skip
+    res = run_correction(
+        robot, cam, const_policy((5.0, 0.0)), identity_pre, (0, 0), "pick", clock=clock, cfg=cfg
+    )
     assert res.step_clips == res.updates == 3
     assert res.distance_mm == pytest.approx(2.4)
     # step_mm larger than max_step_mm is clipped as well
     clock, robot, cam = setup()
-    res = run_correction(robot, cam, const_policy((1.0, 0.0)), identity_pre, (0, 0), "pick",
-                         clock=clock, cfg=ServoConfig(step_mm=3.0, time_limit_s=0.1))  # fmt: skip
+    res = run_correction(
+        robot,
+        cam,
+        const_policy((1.0, 0.0)),
+        identity_pre,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(step_mm=3.0, time_limit_s=0.1),
+    )
     assert res.step_clips == 1 and res.distance_mm == pytest.approx(1.5)
 
 
 def test_timeout_is_a_recorded_failure() -> None:
     clock, robot, cam = setup()
     pol = const_policy((0.0, 0.0))  # never terminates, never moves
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "place", clock=clock,
-                         cfg=ServoConfig(time_limit_s=2.0))  # fmt: skip
+    res = run_correction(
+        robot,
+        cam,
+        pol,
+        identity_pre,
+        (0, 0),
+        "place",
+        clock=clock,
+        cfg=ServoConfig(time_limit_s=2.0),
+    )
     assert res.outcome == "timeout" and not res.terminated
     assert res.time_s == pytest.approx(2.0) and pol.queries == 20
     assert res.updates == 0 and {t.event for t in res.trace} == {"noop"}
@@ -267,10 +294,18 @@ def test_nan_output_holds_then_recovers() -> None:
 def test_persistent_nan_ends_as_fault() -> None:
     clock, robot, cam = setup()
     pol = GoalPolicy(robot, override=lambda i: nan_output())
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock,
-                         cfg=ServoConfig(max_consecutive_faults=4))  # fmt: skip
+    res = run_correction(
+        robot,
+        cam,
+        pol,
+        identity_pre,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(max_consecutive_faults=4),
+    )
     assert res.outcome == "fault" and res.faults["invalid_output"] == 4
-    assert robot.moves == [] and "in a row" in (res.error or "")
+    assert robot.moves == [] and "in a row (last: invalid_output)" in (res.error or "")
 
 
 def test_stale_frames_hold() -> None:
@@ -287,8 +322,16 @@ def test_stale_frames_hold() -> None:
     cam.script = repeated
     cam.script[4] = old
     pol = const_policy((0.0, 0.0))
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock,
-                         cfg=ServoConfig(time_limit_s=0.8))  # fmt: skip
+    res = run_correction(
+        robot,
+        cam,
+        pol,
+        identity_pre,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(time_limit_s=0.8),
+    )
     events = [t.event for t in res.trace]
     assert events[2] == "hold:stale_frame" and events[4] == "hold:stale_frame"
     assert res.faults["stale_frame"] == 2
@@ -329,8 +372,9 @@ def test_abort_before_start() -> None:
     clock, robot, cam = setup()
     abort = threading.Event()
     abort.set()
-    res = run_correction(robot, cam, const_policy((1, 0)), identity_pre, (0, 0), "pick",
-                         clock=clock, abort=abort)  # fmt: skip
+    res = run_correction(
+        robot, cam, const_policy((1, 0)), identity_pre, (0, 0), "pick", clock=clock, abort=abort
+    )
     assert res.outcome == "aborted" and res.updates == 0 and cam.reads == 0
     assert robot.holds
 
@@ -343,8 +387,9 @@ def test_exception_still_holds() -> None:
             raise RuntimeError("inference crashed")
 
     with pytest.raises(RuntimeError, match="inference crashed"):
-        run_correction(robot, cam, GoalPolicy(robot, override=boom), identity_pre, (0, 0),
-                       "pick", clock=clock)  # fmt: skip
+        run_correction(
+            robot, cam, GoalPolicy(robot, override=boom), identity_pre, (0, 0), "pick", clock=clock
+        )
     assert robot.holds and robot.holds[-1] == clock.now()
 
 
@@ -352,8 +397,16 @@ def test_overruns_counted_and_deadlines_skipped() -> None:
     clock, robot, _ = setup()
     cam = FakeCamera(clock, hook=lambda i: clock.advance(0.25) if i == 1 else None)
     pol = const_policy((0.0, 0.0))
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock,
-                         cfg=ServoConfig(time_limit_s=1.0, max_frame_age_s=1.0))  # fmt: skip
+    res = run_correction(
+        robot,
+        cam,
+        pol,
+        identity_pre,
+        (0, 0),
+        "pick",
+        clock=clock,
+        cfg=ServoConfig(time_limit_s=1.0, max_frame_age_s=1.0),
+    )
     assert res.timing["overruns"] == 1
     starts = [t.t - 100.0 for t in res.trace]
     # ticks stay on the 0.1 s grid; the two deadlines the slow tick ran over are skipped
@@ -367,8 +420,17 @@ def test_shared_timer_accumulates() -> None:
     shared = CycleTimer()
     for _ in range(2):
         clock, robot, cam = setup()
-        run_correction(robot, cam, const_policy((0, 0)), identity_pre, (0, 0), "pick",
-                       clock=clock, cfg=ServoConfig(time_limit_s=0.5), timer=shared)  # fmt: skip
+        run_correction(
+            robot,
+            cam,
+            const_policy((0, 0)),
+            identity_pre,
+            (0, 0),
+            "pick",
+            clock=clock,
+            cfg=ServoConfig(time_limit_s=0.5),
+            timer=shared,
+        )
     assert shared.cycles == 10
     assert shared.summary()["update_hz_max"] > 0
 
@@ -386,10 +448,11 @@ def test_property_commands_stay_inside_limits(actions, normalize, radius, max_st
     clock, robot, cam = setup()
     pol = GoalPolicy(robot)
     pol.override = lambda i: vote(np.tile(actions[i % len(actions)], (4, 1)), np.zeros(4), 0.7, 3)
-    cfg = ServoConfig(radius_mm=radius, max_step_mm=max_step, normalize_step=normalize,
-                      time_limit_s=1.0)  # fmt: skip
+    cfg = ServoConfig(
+        radius_mm=radius, max_step_mm=max_step, normalize_step=normalize, time_limit_s=1.0
+    )
     run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock, cfg=cfg)
-    for (_, pose, _), base in zip(robot.moves, robot.bases):
+    for (_, pose, _), base in zip(robot.moves, robot.bases, strict=True):
         assert np.linalg.norm(pose.xy() - START.xy()) <= radius + 1e-6
         assert np.linalg.norm(pose.xy() - base.xy()) <= max_step + 1e-6
 

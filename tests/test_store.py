@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -43,10 +44,18 @@ def assert_episode_is(ep, i: int) -> None:
         assert ep.meta[key] == pytest.approx(value), key
 
 
-@pytest.fixture
-def store(tmp_path: Path) -> Path:
-    path = tmp_path / "demos"
+@pytest.fixture(scope="module")
+def template(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("template") / "demos"
     write_episodes(path, range(5))
+    return path
+
+
+@pytest.fixture
+def store(tmp_path: Path, template: Path) -> Path:
+    """A fresh copy of a five-episode store."""
+    path = tmp_path / "demos"
+    shutil.copytree(template, path)
     return path
 
 
@@ -264,8 +273,6 @@ def damage_missing_chunk(path: Path) -> None:
 
 
 def damage_missing_ends(path: Path) -> None:
-    import shutil
-
     shutil.rmtree(path / "meta" / "episode_ends")
 
 

@@ -3,6 +3,7 @@ committed episodes, and the next writer trims the torn tail and carries on."""
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import tempfile
@@ -49,7 +50,9 @@ _TEMPLATES: dict[int, Path] = {}
 def _template(committed: int) -> Path:
     """A clean store with ``committed`` episodes, built once per test session and copied."""
     if committed not in _TEMPLATES:
-        path = Path(tempfile.mkdtemp(prefix="ivs-template-")) / "s"
+        root = Path(tempfile.mkdtemp(prefix="ivs-template-"))
+        atexit.register(shutil.rmtree, root, True)
+        path = root / "s"
         with DemoWriter.open(path, attrs=store_attrs(W, H), durable=False) as w:
             for i in range(committed):
                 begin(w, i)

@@ -1,0 +1,254 @@
+"""The simulator as a collection backend: stages each trial with ``world.stage`` and records
+camera frames and encoder poses from ``world.camera`` / ``world.robot`` (plus the true tip,
+under a simulator-only name).
+
+Scene (BRIEF section 3): the target peg, and for a pick its block; 2 to 5 of the other pegs of
+the same group carry blocks at random non-overlapping yaws; for a place the block is in the jaws
+with a small grasp error. The tool (at travel height, jaws across the wall it grasps or holds)
+is put at a random start within ``start_radius_mm`` of the goal by a short approach move, so the
+cable has the history of a real approach (lag along the motion), not the rest state of a teleport.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from collect.protocol import Scene, Trial
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SimStageConfig:
+    """How the simulator stages a trial."""
+
+    start_radius_mm: float = 5.0  # the start is uniform in a disc of this radius about the goal
+    approach_mm: float = 8.0  # length of the approach move that ends at the start
+    approach_speed_mm_s: float = 15.0
+    settle_s: float = 0.2  # wait after the approach before recording
+    neighbours: tuple[int, int] = (2, 5)  # how many other pegs of the group carry blocks
+    grasp_sigma_mm: float = 0.6  # place: std of the grasp error the block hangs with
+    max_roll_rad: float = math.pi / 6  # jaw roll: the wall closest to roll 0, as deploy plans it
+
+
+@dataclass
+class SimTruth:
+    """Ground truth of a staged trial, for the scripted supervisor and for scoring."""
+
+    subtask: str
+    peg: int
+    block_id: int  # the block to pick / the block held
+    goal_xy: np.ndarray  # where the tracked point must go (true tip for pick, block for place)
+    start_error_mm: float  # |goal - tracked point| when recording starts
+
+
+class SimBackend:
+    """`collect.protocol.Backend` over a ``sim2d.PegWorld``.
+
+    ``realtime`` paces the simulation to the wall clock (for a human at the keyboard); without
+    it the simulation runs as fast as it can (scripted supervisor).
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        world: Any,
+        cfg: SimStageConfig | None = None,
+        *,
+        realtime: bool = False,
+        instrument: str | None = None,
+        fps: float = 5.0,
+    ) -> None:
+        from sim2d import geometry  # the simulator is optional for the rest of collect
+
+        self.g = geometry
+        self.world = world
+        self.cfg = cfg or SimStageConfig()
+        self.realtime = realtime
+        self.fps = fps
+        self.instrument = instrument or str(getattr(world.profile, "name", "sim"))
+        self._paused = False
+        self._wall_anchor: tuple[float, float] | None = None  # (sim t, wall t)
+        self.truth: SimTruth | None = None
+        self.target = np.zeros(3)  # the teleop target pose (x, y, roll)
+
+    # -- Backend protocol --
+
+    def store_attrs(self) -> dict[str, Any]:
+        w = self.world
+        h, wd = w.camera.shape
+        return {
+            "fps": self.fps,
+            "camera": {
+                "width": int(wd),
+                "height": int(h),
+                "world_to_pixel": np.asarray(w.camera.affine).tolist(),
+                "intrinsics": None,
+                "model": "sim2d orthographic top-down",
+                "px_per_mm": float(w.camera_model.px_per_mm),
+            },
+            "producer": {
+                "backend": "sim2d",
+                "instrument": self.instrument,
+                "physics_hz": 500.0,
+                "stage": {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__},
+            },
+        }
+
+    def stage(self, trial: Trial) -> Scene:
+        """Reset the world with the trial's seed and set the scene (see module docstring)."""
+        w, g, cfg = self.world, self.g, self.cfg
+        rng = np.random.default_rng([trial.seed, 7])
+        group = g.LEFT_PEGS if trial.peg in g.LEFT_PEGS else g.RIGHT_PEGS
+        others = [p for p in group if p != trial.peg]
+        k = int(rng.integers(cfg.neighbours[0], cfg.neighbours[1] + 1))
+        neighbours = sorted(rng.choice(others, size=min(k, len(others)), replace=False).tolist())
+        if trial.subtask == "pick":
+            yaws = g.random_block_yaws(rng, [trial.peg, *neighbours])
+        else:  # the held block starts on a peg of the other group, then goes into the jaws
+            carrier = (g.RIGHT_PEGS if group == g.LEFT_PEGS else g.LEFT_PEGS)[0]
+            yaws = g.random_block_yaws(rng, neighbours)
+            yaws[carrier] = 0.0
+        w.reset(seed=trial.seed, blocks=yaws)
+        pegs = sorted(yaws)
+        if trial.subtask == "pick":
+            block_id = pegs.index(trial.peg)
+            b = w.judge.block(block_id)
+            pts, rolls = g.grasp_points(b.x, b.y, b.yaw)
+            wall = int(np.argmin(np.abs(rolls)))
+            goal, roll = pts[wall], float(rolls[wall])
+            offset = np.zeros(2)  # tracked point = true tip
+            w.stage.teleport_tool(_pose(w, goal, roll), down=False, jaw_open=True)
+        else:
+            block_id = pegs.index(carrier)
+            roll = float(rng.uniform(-cfg.max_roll_rad, cfg.max_roll_rad))
+            peg_xy = np.asarray(g.PEGS_MM[trial.peg], dtype=float)
+            w.stage.teleport_tool(_pose(w, peg_xy, roll), down=False, jaw_open=False)
+            err = np.clip(rng.normal(0.0, cfg.grasp_sigma_mm, 2), -1.5, 1.5)
+            w.stage.put_in_jaws(block_id, (float(err[0]), float(err[1])), int(rng.integers(3)))
+            b = w.judge.block(block_id)
+            offset = np.array([b.x, b.y]) - w.judge.tip_pose().xy()  # block centre - tip
+            goal = peg_xy
+        # The setpoint that would put the tracked point on the goal, at rest.
+        goal_cmd = self._setpoint_for(goal - offset, roll)
+        r = cfg.start_radius_mm * math.sqrt(rng.uniform())
+        a, b_ang = rng.uniform(0, 2 * math.pi, 2)
+        start = goal_cmd + r * np.array([math.cos(a), math.sin(a)])
+        pre = start - cfg.approach_mm * np.array([math.cos(b_ang), math.sin(b_ang)])
+        w.stage.teleport_tool(_pose(w, pre, roll), down=False, jaw_open=trial.subtask == "pick")
+        w.robot.move_to(_pose(w, start, roll), speed=cfg.approach_speed_mm_s)
+        while w.robot.is_busy():
+            w.clock.sleep_until(w.t + 0.05)
+        w.clock.sleep_until(w.t + cfg.settle_s)
+        self.target = np.array([*start, roll])
+        self.truth = SimTruth(trial.subtask, trial.peg, block_id, np.asarray(goal, float), 0.0)
+        self.truth.start_error_mm = float(np.linalg.norm(self.truth_error()))
+        self._wall_anchor = None
+        peg_px = w.camera.world_to_pixel(np.asarray(g.PEGS_MM[trial.peg], dtype=float))
+        what = "pick the block on" if trial.subtask == "pick" else "place the held block on"
+        return Scene(
+            trial,
+            (float(peg_px[0]), float(peg_px[1])),
+            f"{what} peg {trial.peg} (start {self.truth.start_error_mm:.1f} mm off)",
+            self.truth,
+        )
+
+    def now(self) -> float:
+        return float(self.world.clock.now())
+
+    def advance(self, t: float) -> None:
+        if self.realtime:
+            if self._wall_anchor is None:
+                self._wall_anchor = (self.now(), time.monotonic())
+            sim0, wall0 = self._wall_anchor
+            delay = wall0 + (t - sim0) - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        if not self._paused:
+            self.world.clock.sleep_until(t)
+
+    def pause(self, paused: bool) -> None:
+        self._paused = paused
+        self._wall_anchor = None
+
+    def frame(self) -> dict[str, Any]:
+        w = self.world
+        enc = w.robot.encoder_pose()
+        tip = w.judge.tip_pose()
+        return {
+            "rgb": w.camera.read().rgb,
+            "encoder_xy": (enc.x, enc.y),
+            "roll": enc.roll,
+            "jaw_open": int(w.robot.jaw_open()),
+            "t": self.now(),
+            "sim_true_tip_xy": (tip.x, tip.y),
+        }
+
+    # -- for operators --
+
+    def truth_error(self) -> np.ndarray:
+        """Goal minus the tracked point (true tip for pick, held block centre for place), mm."""
+        t = self.truth
+        if t is None:
+            raise RuntimeError("no trial staged")
+        if t.subtask == "pick":
+            cur = self.world.judge.tip_pose().xy()
+        else:
+            b = self.world.judge.block(t.block_id)
+            cur = np.array([b.x, b.y])
+        return t.goal_xy - cur
+
+    def move_by(self, dx: float, dy: float, speed: float = 8.0) -> None:
+        """Move the commanded pose by (dx, dy) mm from the last target (teleop)."""
+        self.target[:2] += (dx, dy)
+        applied = self.world.robot.move_to(
+            _pose(self.world, self.target[:2], self.target[2]), speed
+        )
+        self.target[:2] = (applied.x, applied.y)
+
+    def move_from_setpoint(self, dx: float, dy: float, speed: float) -> None:
+        """Aim the commanded pose at (dx, dy) mm from where the setpoint is now (re-aims a move
+        in progress, as a hand on the master does)."""
+        sp = self.world.robot.commanded_pose()
+        self.target[:2] = (sp.x + dx, sp.y + dy)
+        applied = self.world.robot.move_to(
+            _pose(self.world, self.target[:2], self.target[2]), speed
+        )
+        self.target[:2] = (applied.x, applied.y)
+
+    def latest_rgb(self) -> np.ndarray:
+        return self.world.camera.read().rgb
+
+    def would_succeed(self) -> bool:
+        """Would the completion (grasp / release) succeed from here? Ground truth, for stats."""
+        t, g, w = self.truth, self.g, self.world
+        if t is None:
+            return False
+        if t.subtask == "pick":
+            b = w.judge.block(t.block_id)
+            tip = w.judge.tip_pose()
+            return g.pick_ok(tip.xy(), tip.roll, np.array([b.x, b.y]), b.yaw) is not None
+        b = w.judge.block(t.block_id)
+        return g.place_outcome(np.array([b.x, b.y]), b.yaw, t.goal_xy) == "on_peg"
+
+    def _setpoint_for(self, tip_goal: np.ndarray, roll: float) -> np.ndarray:
+        """Setpoint whose settled tip is at ``tip_goal`` (fixed-point on the static map)."""
+        w = self.world
+        cmd = np.asarray(tip_goal, dtype=float).copy()
+        for _ in range(3):
+            w.stage.teleport_tool(_pose(w, cmd, roll), down=False, jaw_open=w.robot.jaw_open())
+            cmd = cmd + (tip_goal - w.judge.tip_pose().xy())
+        return cmd
+
+
+def _pose(world: Any, xy: np.ndarray, roll: float) -> Any:
+    from sim2d import Pose
+
+    return Pose(float(xy[0]), float(xy[1]), float(roll))

@@ -1,0 +1,57 @@
+"""``ivs-collect info`` and ``verify`` through the real entry point."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from collect.cli import main
+from collect.store import DemoWriter
+from collect.synthetic import store_attrs, synthetic_episode
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Path:
+    path = tmp_path / "demos"
+    with DemoWriter.open(path, attrs=store_attrs(8, 6), durable=False) as w:
+        for i in range(4):
+            meta, frames = synthetic_episode(i, 6, 8)
+            w.begin_episode(meta)
+            for f in frames:
+                w.add_frame(**f)
+            w.commit_episode()
+    return path
+
+
+def test_info_json(store: Path, capsys) -> None:
+    assert main(["info", str(store), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["episodes"] == 4 and s["episodes_per_subtask"] == {"pick": 2, "place": 2}
+    assert s["episodes_per_peg"] == {"0": {"pick": 1, "place": 1}, "1": {"pick": 1, "place": 1}}
+    assert sum(s["frames_per_subtask"].values()) == s["frames"] > 0
+    assert s["size_bytes"] > 0 and len(s["fingerprint"]) == 32
+    assert s["arrays"]["rgb"]["chunks"] == [1, 6, 8, 3]
+
+
+def test_info_text(store: Path, capsys) -> None:
+    assert main(["info", str(store)]) == 0
+    out = capsys.readouterr().out
+    assert "episodes 4" in out and "pick :    2 episodes" in out and "fingerprint" in out
+
+
+def test_verify_ok_and_damaged(store: Path, capsys) -> None:
+    assert main(["verify", str(store)]) == 0
+    assert "ok:" in capsys.readouterr().out
+    (store / "data" / "rgb" / "2.0.0.0").unlink()
+    assert main(["verify", str(store)]) == 1
+    err = capsys.readouterr().err
+    assert "truncated array: data/rgb is missing 1 chunk file(s)" in err and "FAILED" in err
+    assert main(["info", str(store)]) == 1
+    assert "error:" in capsys.readouterr().err
+
+
+def test_verify_missing_store(tmp_path: Path, capsys) -> None:
+    assert main(["verify", str(tmp_path / "nope")]) == 1
+    assert "no such demo store" in capsys.readouterr().err

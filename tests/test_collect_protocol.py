@@ -1,0 +1,145 @@
+"""The collection protocol: trial order, resume, the scripted supervisor and the keyboard teleop
+on the simulator, driven through the real entry functions with tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from collect.cli import main
+from collect.operators import ScriptedKeys, TerminalKeys
+from collect.protocol import FLS_PEGS_MM, ProtocolConfig, pending, progress_text, trial_seed
+from collect.record import SimRecordConfig, TeleopConfig, record_sim, record_teleop
+from collect.store import DemoReader, check_store
+
+sim2d = pytest.importorskip("sim2d")
+
+
+def test_peg_table_matches_the_simulator() -> None:
+    np.testing.assert_allclose(FLS_PEGS_MM, sim2d.PEGS_MM)
+
+
+def test_trials_are_rep_major_and_resume_from_counts() -> None:
+    cfg = ProtocolConfig(reps=2, pegs=(0, 5))
+    todo = pending({}, cfg)
+    assert todo[:4] == [("pick", 0, 0), ("place", 0, 0), ("pick", 5, 0), ("place", 5, 0)]
+    assert len(todo) == cfg.total == 8
+    assert pending({("pick", 0): 2, ("place", 0): 1}, cfg)[0] == ("pick", 5, 0)
+    assert pending({(s, p): 2 for s in ("pick", "place") for p in (0, 5)}, cfg) == []
+    text = progress_text({("pick", 0): 1}, cfg)
+    assert "progress 1/8" in text and "1/2" in text
+    assert trial_seed(3, "pick", 4, 1, 0) == trial_seed(3, "pick", 4, 1, 0)
+    assert len({trial_seed(3, s, p, r, a) for s in ("pick", "place") for p in range(3)
+                for r in range(3) for a in range(2)}) == 36  # fmt: skip
+
+
+def _digests(path: Path) -> dict[tuple[str, int, int], str]:
+    """(subtask, peg, seed) -> digest: identifies what each demonstration recorded."""
+    r = DemoReader(path)
+    m = r.meta
+    return {(s, p, sd): d for s, p, sd, d in zip(m["subtask"], m["peg"], m["seed"], m["digest"], strict=True)}  # fmt: skip
+
+
+def test_scripted_collection_resumes_and_replays_identically(tmp_path: Path) -> None:
+    proto = ProtocolConfig(reps=1, pegs=(2, 7), seed=11)
+    full = tmp_path / "full"
+    s = record_sim(SimRecordConfig(out=full, protocol=proto, progress=False))
+    assert s["session"]["complete"] and s["episodes"] == 4
+    r = DemoReader(full)
+    assert r.counts() == {("pick", 2): 1, ("place", 2): 1, ("pick", 7): 1, ("place", 7): 1}
+    ep = r.episode(1)
+    assert ep.meta["subtask"] == "place" and ep.meta["operator"] == "scripted-supervisor"
+    assert ep.meta["instrument"] == "A" and ep.meta["seed"] == trial_seed(11, "place", 2, 0, 0)
+    cam = r.attrs["camera"]
+    assert ep.data["rgb"].shape[1:] == (cam["height"], cam["width"], 3)
+    assert 0 < ep.meta["peg_px"][0] < cam["width"] and 0 < ep.meta["peg_px"][1] < cam["height"]
+    assert (ep.data["jaw_open"] == 0).all() and (r.episode(0).data["jaw_open"] == 1).all()
+    np.testing.assert_allclose(np.diff(ep.data["t"])[:-1], 0.2, atol=1e-6)
+    assert 3 <= ep.num_frames <= 30
+    # The supervisor ends near the goal: the last true tip is where the correction went.
+    assert np.linalg.norm(ep.data["sim_true_tip_xy"][-1] - ep.data["sim_true_tip_xy"][0]) > 0
+    assert check_store(full).ok
+
+    # Resuming a complete store records nothing.
+    again = record_sim(SimRecordConfig(out=full, protocol=proto, progress=False))
+    assert again["session"]["accepted"] == 0 and again["fingerprint"] == s["fingerprint"]
+
+    # A session interrupted after the picks, resumed for the rest: the same demonstrations.
+    part = tmp_path / "part"
+    record_sim(SimRecordConfig(out=part, protocol=ProtocolConfig(reps=1, pegs=(2, 7), seed=11,
+                                                                  subtasks=("pick",)), progress=False))  # fmt: skip
+    record_sim(SimRecordConfig(out=part, protocol=proto, progress=False))
+    assert _digests(part) == _digests(full)
+
+
+def test_keyboard_teleop_accept_redo_pause_quit(tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    png = tmp_path / "view.png"
+    keys = ScriptedKeys(
+        ["right", "right", "up", "enter", "r"]  # first try: end, then redo at the review
+        + ["left", "p", "right", "right", None, "p", "D"]  # rights ignored while paused
+        + [None] * 10  # let the move finish
+        + ["enter", "a"]  # end and accept
+        + ["w", "r"]  # redo while recording
+        + ["enter", "a"]  # the next trial: accept
+        + ["q"]  # quit during the third trial
+    )
+    log_path = tmp_path / "log.txt"
+    with log_path.open("w") as log:
+        s = record_teleop(
+            TeleopConfig(out=out, protocol=ProtocolConfig(reps=1, pegs=(4, 5)), user="tester",
+                         view_png=png, realtime=False),
+            keys=keys, out=log,
+        )  # fmt: skip
+    assert keys.remaining == 0
+    assert s["episodes"] == 2 and s["session"]["redone"] == 2 and s["session"]["quit"] is True
+    r = DemoReader(out)
+    assert [m for m in r.meta["subtask"]] == ["pick", "place"]
+    assert set(r.meta["operator"]) == {"teleop:tester"}
+    # Keys moved the tool: left 0.5 mm, then D = 5 steps right; nothing while paused.
+    xy = r.episode(0).data["encoder_xy"]
+    assert xy[-1, 0] - xy[0, 0] == pytest.approx(-0.5 + 2.5, abs=0.02)
+    assert xy[-1, 1] == pytest.approx(xy[0, 1], abs=0.02)
+    assert png.exists() and png.stat().st_size > 1000
+    text = log_path.read_text()
+    assert "progress 0/4" in text and "progress 2/4" in text and "paused" in text
+
+
+def test_keyboard_teleop_quit_discards_in_flight(tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    keys = ScriptedKeys(["right", "right", "q"])
+    with open(os.devnull, "w") as devnull:
+        s = record_teleop(
+            TeleopConfig(out=out, protocol=ProtocolConfig(reps=1, pegs=(0,)), view_png=None,
+                         realtime=False),
+            keys=keys, out=devnull,
+        )  # fmt: skip
+    assert s["session"]["quit"] and s["episodes"] == 0
+
+
+def test_terminal_keys_read_a_pty() -> None:
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        with os.fdopen(slave, "r", closefd=False) as stream, TerminalKeys(stream) as keys:
+            os.write(master, b"\x1b[Aa\r q")
+            got = [keys.get(0.5) for _ in range(5)]
+            assert got == ["up", "a", "enter", "space", "q"]
+            assert keys.get(0.01) is None
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_cli_sim(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "demos"
+    args = ["sim", "--out", str(out), "--reps", "1", "--pegs", "9", "--no-progress", "--json"]
+    assert main(args) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["episodes"] == 2 and s["frames"]["pick"] > 0 and s["frames"]["place"] > 0
+    assert main(["verify", str(out)]) == 0
