@@ -62,3 +62,7 @@ calibrate-report trials="50" seed="50000":
 
 snapshot:
     .venv/bin/ivs-sim snapshot --instrument A --seed 0 --out docs/scene.png
+
+# Regenerate the committed CI regression model from data/demos_A.
+regress-model:
+    {{py}} scripts/make_regress_model.py --data {{store}}

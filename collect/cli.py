@@ -248,7 +248,30 @@ def _add_teleop(sub: Any) -> None:
     s.set_defaults(func=cmd_teleop)
 
 
-_RECORDING_PARSERS: list[Callable[[Any], None]] = [_add_sim, _add_teleop]
+def cmd_fiducial(a: argparse.Namespace) -> int:
+    from collect.fiducial import FiducialConfig, record, save
+
+    cfg = FiducialConfig(instrument=a.instrument, samples=a.samples, seed=a.seed)
+    data = record(cfg, progress=not a.no_progress)
+    save(data, a.out)
+    import numpy as np
+
+    err = np.linalg.norm(data["tip"] - data["cmd"][:, :2], axis=1)
+    print(f"wrote {a.out}: {cfg.samples} samples, tip error vs command mean {err.mean():.2f} mm")
+    return 0
+
+
+def _add_fiducial(sub: Any) -> None:
+    s = sub.add_parser("fiducial", help="sim: calibration motion with tracked tip (for CAL)")
+    s.add_argument("--instrument", default="A", help="profile name or TOML path")
+    s.add_argument("--samples", type=int, default=1800, help="waypoints (the paper: ~1800)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help=".npz file to write")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_fiducial)
+
+
+_RECORDING_PARSERS: list[Callable[[Any], None]] = [_add_sim, _add_teleop, _add_fiducial]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
-    except (StoreError, TerminalError, ImportError) as e:  # ImportError: a missing backend
+    except (StoreError, TerminalError, ImportError, ValueError) as e:  # ImportError: a missing backend
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

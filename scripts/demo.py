@@ -26,8 +26,9 @@ def run(*cmd: str) -> None:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--out", type=Path, default=Path("out/demo"))
     ap.add_argument("--reps", type=int, default=4, help="demos per peg and subtask")
     ap.add_argument("--epochs", type=int, default=4)
@@ -40,36 +41,82 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     store, run_dir, model = args.out / "demos_A", args.out / "run", args.out / "ivs_A.onnx"
-    run(str(BIN / "ivs-sim"), "snapshot", "--instrument", "A", "--seed", "0",
-        "--out", str(args.out / "scene.png"))
-    run(str(BIN / "ivs-collect"), "sim", "--out", str(store), "--instrument", "A",
-        "--reps", str(args.reps), "--seed", "100")
-    run(str(BIN / "ivs-train"), "fit", "--data", str(store), "--out", str(run_dir),
-        "--ensemble", "4", "--epochs", str(args.epochs))
+    run(
+        str(BIN / "ivs-sim"),
+        "snapshot",
+        "--instrument",
+        "A",
+        "--seed",
+        "0",
+        "--out",
+        str(args.out / "scene.png"),
+    )
+    run(
+        str(BIN / "ivs-collect"),
+        "sim",
+        "--out",
+        str(store),
+        "--instrument",
+        "A",
+        "--reps",
+        str(args.reps),
+        "--seed",
+        "100",
+    )
+    run(
+        str(BIN / "ivs-train"),
+        "fit",
+        "--data",
+        str(store),
+        "--out",
+        str(run_dir),
+        "--ensemble",
+        "4",
+        "--epochs",
+        str(args.epochs),
+    )
     run(str(BIN / "ivs-train"), "export", "--run", str(run_dir), "--out", str(model))
     rows = []
     for inst in ("A", "B", "C"):
         res = {}
         for policy in ("uncal", "ivs"):
             js = args.out / f"{policy}_{inst}.json"
-            cmd = [str(BIN / "ivs-deploy"), "eval", "--policy", policy, "--instrument", inst,
-                   "--trials", str(args.trials), "--seed", str(args.seed), "--json", str(js),
-                   "--quiet"]
+            cmd = [
+                str(BIN / "ivs-deploy"),
+                "eval",
+                "--policy",
+                policy,
+                "--instrument",
+                inst,
+                "--trials",
+                str(args.trials),
+                "--seed",
+                str(args.seed),
+                "--json",
+                str(js),
+                "--quiet",
+            ]
             if policy == "ivs":
                 cmd += ["--model", str(model)]
             run(*cmd)
             res[policy] = json.loads(js.read_text())
         rows.append((inst, res))
     print()
-    print(f"IVS vs UNCAL, {args.trials} trials per cell, seeds {args.seed}..{args.seed + args.trials - 1}"
-          f" (model trained on {args.reps * 24} demos of instrument A)")
-    print(f"{'instrument':<11}{'UNCAL':>10}{'IVS':>10}{'IVS pick':>10}{'IVS place':>11}"
-          f"{'updates p/p':>13}")
+    print(
+        f"IVS vs UNCAL, {args.trials} trials per cell, seeds {args.seed}..{args.seed + args.trials - 1}"
+        f" (model trained on {args.reps * 24} demos of instrument A)"
+    )
+    print(
+        f"{'instrument':<11}{'UNCAL':>10}{'IVS':>10}{'IVS pick':>10}{'IVS place':>11}"
+        f"{'updates p/p':>13}"
+    )
     for inst, r in rows:
         u, i = r["uncal"], r["ivs"]
         upd = "/".join(f"{i.get(k, {}).get('mean_updates', 0):.1f}" for k in ("pick", "place"))
-        print(f"{inst:<11}{100 * u['transfer_success_rate']:>9.1f}%{100 * i['transfer_success_rate']:>9.1f}%"
-              f"{100 * i['pick_success_rate']:>9.1f}%{100 * i['place_success_rate']:>10.1f}%{upd:>13}")
+        print(
+            f"{inst:<11}{100 * u['transfer_success_rate']:>9.1f}%{100 * i['transfer_success_rate']:>9.1f}%"
+            f"{100 * i['pick_success_rate']:>9.1f}%{100 * i['place_success_rate']:>10.1f}%{upd:>13}"
+        )
     print()
     print(f"pictures: {args.out / 'scene.png'}, training curves in {run_dir}/")
     print(f"done in {time.perf_counter() - t0:.0f} s")

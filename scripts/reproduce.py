@@ -1,0 +1,523 @@
+"""Reproduce the paper's four tables in the simulator, from an empty folder.
+
+    python scripts/reproduce.py --out out/reproduce [--trials 50]
+
+1. collect instrument A's 360 demonstrations (scripted supervisor);
+2. train and export the ensemble: k = 8 (the ablation uses its first 1, 2, 4, 8 members) and a
+   separately trained k = 4 model (the IVS rows);
+3. record calibration motion (1800 samples, the sim's ground truth as fiducials) and fit CAL for
+   A, B and C;
+4. evaluate on reporting seeds (REPORT_SEED + i, never used for tuning), both cores in use;
+5. write REPORT.md with each table beside the paper's, PNG plots, an image strip of one pick and
+   one place correction, and a GIF of a full IVS trial.
+
+Every step is skipped when its output exists, so an interrupted run resumes. The same command on
+the same seeds gives the same tables (wall times aside).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+REPORT_SEED = 80000  # reporting seeds: 80000 .. 80000 + trials - 1
+DEMO_SEED = 100
+CAL_SEEDS = {"A": 11, "B": 12, "C": 13}
+
+PAPER_T1 = {  # instrument A: pick %, place %, s per transfer, successes/attempts, transfer %
+    "UNCAL": (96.3, 75.7, 8.7, "77/106", 72.6),
+    "CAL": (97.9, 99.6, 9.5, "116/119", 97.5),
+    "IVS": (99.2, 100.0, 10.2, "118/119", 99.2),
+}
+PAPER_T2 = {  # rows: instrument run on; columns: UNCAL, CAL_A, CAL_B, CAL_C, IVS_A
+    "A": (72.6, 97.5, 48.1, 55.2, 99.2),
+    "B": (31.3, 58.5, 98.3, 67.0, 99.2),
+    "C": (47.2, 27.8, 81.6, 97.4, 100.0),
+}
+PAPER_T3 = {1: (15.6, 97.2), 2: (12.8, 98.6), 4: (10.0, 100.0), 8: (7.1, 100.0)}
+PAPER_T4 = {"pick": (7.0, 0.70, 2.17), "place": (5.0, 0.52, 1.93)}
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def run(*cmd: str) -> None:
+    log("+ " + " ".join(cmd))
+    subprocess.run(cmd, check=True)
+
+
+# --- pipeline steps ----------------------------------------------------------------------------
+def collect_demos(out: Path) -> Path:
+    store = out / "demos_A"
+    if not (store / "meta").exists() or _episodes(store) < 360:
+        run(
+            str(BIN / "ivs-collect"),
+            "sim",
+            "--out",
+            str(store),
+            "--instrument",
+            "A",
+            "--reps",
+            "15",
+            "--seed",
+            str(DEMO_SEED),
+            "--no-progress",
+        )
+    return store
+
+
+def _episodes(store: Path) -> int:
+    from collect.store import DemoReader
+
+    try:
+        return len(DemoReader(store))
+    except Exception:
+        return 0
+
+
+def train_models(out: Path, store: Path, epochs: int | None) -> dict[int, Path]:
+    models = {}
+    for k in (8, 4):
+        model = out / f"ivs_A_k{k}.onnx"
+        if not model.exists():
+            cmd = [
+                str(BIN / "ivs-train"),
+                "fit",
+                "--data",
+                str(store),
+                "--out",
+                str(out / f"run_k{k}"),
+                "--ensemble",
+                str(k),
+                "--seed",
+                str(k),
+                "--no-progress",
+            ]
+            if epochs:
+                cmd += ["--epochs", str(epochs)]
+            run(*cmd)
+            run(
+                str(BIN / "ivs-train"),
+                "export",
+                "--run",
+                str(out / f"run_k{k}"),
+                "--out",
+                str(model),
+                "--omega",
+                "0.9",
+                "--kappa",
+                str(k),
+            )
+        models[k] = model
+    return models
+
+
+def calibrate(out: Path) -> dict[str, Path]:
+    cals = {}
+    for inst, seed in CAL_SEEDS.items():
+        data, model = out / f"cal_{inst}.npz", out / f"cal_{inst}.onnx"
+        if not data.exists():
+            run(
+                str(BIN / "ivs-collect"),
+                "fiducial",
+                "--instrument",
+                inst,
+                "--samples",
+                "1800",
+                "--seed",
+                str(seed),
+                "--out",
+                str(data),
+                "--no-progress",
+            )
+        if not model.exists():
+            run(str(BIN / "ivs-train"), "calibrate", "--data", str(data), "--out", str(model))
+        cals[inst] = model
+    return cals
+
+
+def cell(out: Path, name: str, trials: int, **kw) -> dict:
+    """One evaluation cell, cached as JSON."""
+    from deploy.eval import EvalConfig, evaluate, write_json
+
+    path = out / "cells" / f"{name}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    log(f"evaluating {name} ({trials} trials)")
+    cfg = EvalConfig(trials=trials, seed=REPORT_SEED, **kw)
+    summary, trial_results = evaluate(cfg, progress=False)
+    dists = {
+        k: [
+            s.correction["distance_mm"]
+            for t in trial_results
+            for tr in t.transfers
+            for s in tr.subtasks
+            if s.kind == k and s.correction
+        ]
+        for k in ("pick", "place")
+    }
+    summary["correction_distances_mm"] = dists
+    write_json(summary, path)
+    return summary
+
+
+def evaluate_all(out: Path, trials: int, models: dict[int, Path], cals: dict[str, Path]) -> dict:
+    res: dict = {}
+    for inst in ("A", "B", "C"):
+        res[("UNCAL", inst)] = cell(out, f"uncal_{inst}", trials, policy="uncal", instrument=inst)
+        for cal, path in cals.items():
+            res[(f"CAL_{cal}", inst)] = cell(
+                out,
+                f"cal{cal}_{inst}",
+                trials,
+                policy="cal",
+                instrument=inst,
+                calibration=str(path),
+            )
+        res[("IVS", inst)] = cell(
+            out, f"ivs4_{inst}", trials, policy="ivs", instrument=inst, model=str(models[4])
+        )
+    for k in (1, 2, 4, 8):
+        res[(f"k{k}", "A")] = cell(
+            out,
+            f"ivs8_k{k}_A",
+            trials,
+            policy="ivs",
+            instrument="A",
+            model=str(models[8]),
+            ensemble_size=k,
+        )
+    return res
+
+
+# --- report ------------------------------------------------------------------------------------
+def pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def flag(ours: float, paper: float) -> str:
+    return " (!)" if abs(ours - paper) > 10 else ""
+
+
+def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: float) -> str:
+    L = [
+        "# IVS in simulation: the paper's tables reproduced",
+        "",
+        f"Generated by `python scripts/reproduce.py --out {out} --trials {trials}` in "
+        f"{elapsed / 60:.1f} min on this machine. Every cell: {trials} trials "
+        f"(6 transfers left→right, then the transferred blocks back) on reporting seeds "
+        f"{REPORT_SEED}..{REPORT_SEED + trials - 1}, which were never used for tuning. "
+        "IVS was trained on instrument A only (360 scripted demonstrations). `(!)` marks a "
+        "number more than 10 points from the paper; see *Differences* below.",
+        "",
+    ]
+    L += [
+        "## Table 1 — baselines on instrument A",
+        "",
+        "| policy | pick % | place % | s / transfer | successes / attempts | transfer % | paper (pick, place, s, s/a, %) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, key in (("UNCAL", ("UNCAL", "A")), ("CAL", ("CAL_A", "A")), ("IVS", ("IVS", "A"))):
+        s = res[key]
+        p = PAPER_T1[name]
+        L.append(
+            f"| {name} | {pct(s['pick_success_rate'])} | {pct(s['place_success_rate'])} | "
+            f"{s['mean_transfer_time_s']:.1f} | {s['transfers_succeeded']}/{s['transfers_attempted']} | "
+            f"{pct(s['transfer_success_rate'])}{flag(100 * s['transfer_success_rate'], p[4])} | "
+            f"{p[0]}, {p[1]}, {p[2]}, {p[3]}, {p[4]} |"
+        )
+    L += [
+        "",
+        "## Table 2 — instrument transfer (transfer success %, ours / paper)",
+        "",
+        "| run on | UNCAL | CAL_A | CAL_B | CAL_C | IVS_A |",
+        "|---|---|---|---|---|---|",
+    ]
+    for inst in ("A", "B", "C"):
+        cells = []
+        for j, col in enumerate(("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")):
+            v = 100 * res[(col, inst)]["transfer_success_rate"]
+            p = PAPER_T2[inst][j]
+            cells.append(f"{v:.1f} / {p}{flag(v, p)}")
+        L.append(f"| {inst} | " + " | ".join(cells) + " |")
+    L += [
+        "",
+        "## Table 3 — ensemble size (instrument A, first k members of the k = 8 model)",
+        "",
+        "| k | loop rate Hz | update_hz_max (this CPU) | transfer % | paper Hz | paper % |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k in (1, 2, 4, 8):
+        s = res[(f"k{k}", "A")]
+        ticks = [
+            s[x]["mean_updates"] / max(s[x]["mean_correction_time_s"], 1e-9)
+            for x in ("pick", "place")
+            if x in s and s[x]["mean_correction_time_s"] > 0
+        ]
+        rate = f"{np.mean(ticks):.1f}" if ticks else "-"
+        v = 100 * s["transfer_success_rate"]
+        L.append(
+            f"| {k} | {rate} | {s.get('update_hz_max', 0):.0f} | {v:.1f}{flag(v, PAPER_T3[k][1])} | "
+            f"{PAPER_T3[k][0]} | {PAPER_T3[k][1]} |"
+        )
+    L += [
+        "",
+        "## Table 4 — efficiency of the corrections (IVS_A, per instrument and mean)",
+        "",
+        "| instrument | pick updates | pick s | pick mm | place updates | place s | place mm | timeouts |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    means = {"pick": [], "place": []}
+    for inst in ("A", "B", "C"):
+        s = res[("IVS", inst)]
+        row = [inst]
+        for k in ("pick", "place"):
+            c = s[k]
+            row += [
+                f"{c['mean_updates']:.1f}",
+                f"{c['mean_correction_time_s']:.2f}",
+                f"{c['mean_correction_distance_mm']:.2f}",
+            ]
+            means[k].append(
+                (c["mean_updates"], c["mean_correction_time_s"], c["mean_correction_distance_mm"])
+            )
+        row.append(str(s["pick"]["correction_timeouts"] + s["place"]["correction_timeouts"]))
+        L.append("| " + " | ".join(row) + " |")
+    m = {k: np.mean(v, axis=0) for k, v in means.items()}
+    L.append(
+        f"| mean | {m['pick'][0]:.1f} | {m['pick'][1]:.2f} | {m['pick'][2]:.2f} | "
+        f"{m['place'][0]:.1f} | {m['place'][1]:.2f} | {m['place'][2]:.2f} | |"
+    )
+    L.append(
+        f"| paper | {PAPER_T4['pick'][0]} | {PAPER_T4['pick'][1]} | {PAPER_T4['pick'][2]} | "
+        f"{PAPER_T4['place'][0]} | {PAPER_T4['place'][1]} | {PAPER_T4['place'][2]} | |"
+    )
+    L += [
+        "",
+        "## Calibration accuracy of CAL (mean tip error on held-out calibration motion, mm)",
+        "",
+        "| model | trained on | before | after |",
+        "|---|---|---|---|",
+    ]
+    for inst, r in cal_reports.items():
+        L.append(
+            f"| CAL_{inst} | {inst} | {r['val_error_before_mm']:.2f} | {r['val_error_after_mm']:.2f} |"
+        )
+    L += [
+        "",
+        "Tip error after the approach phase in the trials (true vs encoder, all subtasks):",
+        "",
+        "| policy | A | B | C |",
+        "|---|---|---|---|",
+    ]
+    for col in ("UNCAL", "CAL_A", "CAL_B", "CAL_C"):
+        L.append(
+            f"| {col} | "
+            + " | ".join(
+                f"{res[(col, i)]['tip_error']['all']['mean_mm']:.2f}" for i in ("A", "B", "C")
+            )
+            + " |"
+        )
+    L += [
+        "",
+        "![success by policy and instrument](success.png)",
+        "",
+        "![correction distances](corrections.png)",
+        "",
+        "![one pick and one place correction](strip.png)",
+        "",
+        "A full IVS trial on instrument B: [trial.mp4](trial.mp4) (3x speed); its start as a GIF: ![trial](trial.gif)",
+        "",
+    ]
+    return "\n".join(L) + "\n"
+
+
+def plots(out: Path, res: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = ("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    w = 0.16
+    for j, col in enumerate(cols):
+        vals = [100 * res[(col, i)]["transfer_success_rate"] for i in ("A", "B", "C")]
+        ax.bar(np.arange(3) + (j - 2) * w, vals, w, label=col)
+    ax.set_xticks(range(3), ["instrument A", "instrument B", "instrument C"])
+    ax.set_ylabel("transfer success %")
+    ax.set_ylim(0, 105)
+    ax.legend(ncol=5, fontsize=8, loc="lower center")
+    ax.set_title("Peg transfer in simulation (IVS trained on A only)")
+    fig.tight_layout()
+    fig.savefig(out / "success.png", dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2), sharey=True)
+    for ax, kind in zip(axes, ("pick", "place"), strict=True):
+        for inst in ("A", "B", "C"):
+            d = res[("IVS", inst)]["correction_distances_mm"][kind]
+            ax.hist(d, bins=np.arange(0, 8.5, 0.5), histtype="step", label=inst)
+        ax.set_title(f"{kind}: commanded correction distance")
+        ax.set_xlabel("mm")
+    axes[0].set_ylabel("corrections")
+    axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(out / "corrections.png", dpi=120)
+    plt.close(fig)
+
+
+def strip_and_gif(out: Path, model: Path) -> None:
+    """Crops the policy saw during one pick and one place correction, with the target peg and
+    the predicted action drawn on; and a GIF of a full IVS trial (instrument B)."""
+    import cv2
+    import imageio.v2 as imageio
+
+    from deploy.coarse import CoarsePolicy
+    from deploy.onnx_policy import OnnxEnsemble
+    from deploy.servo import ServoConfig, VisualServo
+    from deploy.sim_backend import SimSession
+    from deploy.trial import run_trial
+
+    s = SimSession.make("B", REPORT_SEED + 999)
+    seen: dict[str, list[np.ndarray]] = {"pick": [], "place": []}  # longest correction so far
+    current: dict[str, list[np.ndarray]] = {"pick": [], "place": []}
+    gif: list[np.ndarray] = []
+
+    class Spy:
+        """The ensemble, recording what it saw and said (first correction of each kind)."""
+
+        def __init__(self, pol: OnnxEnsemble) -> None:
+            self.pol = pol
+
+        def __getattr__(self, name: str):
+            return getattr(self.pol, name)
+
+        def query(self, crop: np.ndarray, subtask: str):
+            out_ = self.pol.query(crop, subtask)
+            cur = current[subtask]
+            if len(cur) < 6:
+                img = cv2.resize(crop, (180, 180), interpolation=cv2.INTER_NEAREST)
+                c = np.array([90, 90])
+                a = np.asarray(out_.mean_action, dtype=float)
+                # image v grows downwards while y grows upwards
+                end = c + 40 * np.array([a[0], -a[1]]) / max(np.linalg.norm(a), 1e-6)
+                cv2.circle(img, (90, 90), 16, (60, 230, 60), 1, cv2.LINE_AA)
+                if not out_.terminate:
+                    cv2.arrowedLine(
+                        img,
+                        (90, 90),
+                        (int(end[0]), int(end[1])),
+                        (80, 160, 255),
+                        2,
+                        cv2.LINE_AA,
+                        tipLength=0.25,
+                    )
+                label = f"{subtask} {len(cur) + 1}" + (" stop" if out_.terminate else "")
+                cv2.putText(
+                    img,
+                    label,
+                    (4, 16),
+                    cv2.FONT_HERSHEY_SIMPLEX,
+                    0.5,
+                    (255, 255, 255),
+                    1,
+                    cv2.LINE_AA,
+                )
+                cur.append(img)
+            if out_.terminate:
+                if len(cur) > len(seen[subtask]):
+                    seen[subtask] = list(cur)
+                cur.clear()
+            return out_
+
+    class GifClock:
+        def __init__(self) -> None:
+            self.next = 0.0
+
+        def now(self) -> float:
+            return s.clock.now()
+
+        def sleep_until(self, t: float) -> None:
+            while self.next <= t:
+                s.clock.sleep_until(self.next)
+                gif.append(
+                    cv2.resize(s.camera.read().rgb, (416, 272), interpolation=cv2.INTER_AREA)
+                )
+                self.next += 0.25
+            s.clock.sleep_until(t)
+
+    clock = GifClock()
+    pol = OnnxEnsemble(model)
+    servo = VisualServo(Spy(pol), clock=clock, cfg=ServoConfig(record_trace=False))
+
+    def corrector(kind: str, peg: int, xy: np.ndarray) -> dict:
+        res = servo.correct(s.robot, s.camera, s.camera.world_to_pixel(np.asarray(xy)), kind)
+        d = res.to_dict()
+        return {k: d[k] for k in ("status", "updates", "time_s", "distance_mm")}
+
+    run_trial(
+        CoarsePolicy(s.robot, clock), clock, s.perceive, s.referee, REPORT_SEED + 999, corrector
+    )
+    rows = []
+    for kind in ("pick", "place"):
+        crops = seen[kind]
+        if crops:
+            pad = [np.zeros_like(crops[0])] * (6 - len(crops))
+            rows.append(np.concatenate(crops + pad, axis=1))
+    if rows:
+        cv2.imwrite(
+            str(out / "strip.png"), cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR)
+        )
+    h, w = gif[0].shape[:2]
+    video = cv2.VideoWriter(str(out / "trial.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 12, (w, h))
+    for f in gif:
+        video.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    video.release()
+    # A small GIF of the first transfers (third scale, every other frame) for quick viewing.
+    small = [cv2.resize(f, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for f in gif[:160:2]]
+    imageio.mimsave(out / "trial.gif", small, duration=0.15, loop=0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--out", type=Path, default=Path("out/reproduce"))
+    ap.add_argument("--trials", type=int, default=50)
+    ap.add_argument("--epochs", type=int, default=None, help="override training epochs")
+    args = ap.parse_args()
+    out = args.out
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    store = collect_demos(out)
+    models = train_models(out, store, args.epochs)
+    cals = calibrate(out)
+    cal_reports = {}
+    import onnx
+
+    for inst, path in cals.items():
+        meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+        cal_reports[inst] = json.loads(meta["ivs_cal"])["report"]
+    res = evaluate_all(out, args.trials, models, cals)
+    plots(out, res)
+    strip_and_gif(out, models[4])
+    text = write_report(out, res, args.trials, cal_reports, time.perf_counter() - t0)
+    (out / "REPORT.md").write_text(text)
+    flat = {f"{k[0]}@{k[1]}": v for k, v in res.items()}
+    (out / "results.json").write_text(json.dumps(flat, indent=2))
+    print(text)
+    log(f"done in {(time.perf_counter() - t0) / 60:.1f} min; report: {out / 'REPORT.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
