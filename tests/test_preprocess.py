@@ -111,8 +111,7 @@ def test_thresholds_separate_the_renderers_red_from_grey() -> None:
     red_px, grey_px = [], []
     for _ in range(300):
         look = render.Look.sample(rng)
-        r = render.Renderer.__new__(render.Renderer)  # only its colour transform is needed
-        r.look, r._colors = look, {}
+        r = render.Renderer(render.CameraModel(width=16, height=16), look)
         red_px += [r.c(c, shadow=s) for c in reds for s in (False, True)]
         grey_px += [r.c(c) for c in greys]
     red_ok = red_mask(np.array(red_px, np.uint8)[None], cfg).mean()

@@ -72,6 +72,17 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         help="crops to run through onnx.reference (0 = skip; slow on full-size models)",
     )
+    e.add_argument("--omega", type=float, default=None, help="default termination threshold")
+    e.add_argument("--kappa", type=int, default=None, help="default members that must agree")
+
+    c = sub.add_parser("calibrate", help="fit the CAL baseline's tip model and export it")
+    c.add_argument("--data", required=True, help=".npz from `ivs-collect fiducial`")
+    c.add_argument("--out", required=True, help="output .onnx path")
+    c.add_argument("--window", type=int, default=4, help="commands in the LSTM's history")
+    c.add_argument("--members", type=int, default=3, help="ensemble size (median)")
+    c.add_argument("--steps", type=int, default=1500)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--no-progress", action="store_true")
     return p
 
 
@@ -144,7 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         elif a.cmd == "export":
             from train.export import export
 
-            rep = export(a.run, a.out, reference_frames=a.reference_frames)
+            rep = export(
+                a.run, a.out, reference_frames=a.reference_frames, omega=a.omega, kappa=a.kappa
+            )
             print(
                 json.dumps(
                     {
@@ -157,6 +170,12 @@ def main(argv: list[str] | None = None) -> int:
                     }
                 )
             )
+        elif a.cmd == "calibrate":
+            from train.calibration import CalFitConfig, fit_calibration
+
+            cfg = CalFitConfig(data=a.data, out=a.out, window=a.window, members=a.members,
+                               steps=a.steps, seed=a.seed)
+            print(json.dumps(fit_calibration(cfg, progress=not a.no_progress)))
     except (StoreError, ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
         log.error("%s", e)
         return 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +11,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the backend)
 import numpy as np  # noqa: E402
+
+from train.checkpoint import atomic_write_bytes  # noqa: E402
 
 __all__ = ["plot_curves"]
 
@@ -25,7 +28,8 @@ def plot_curves(history: list[dict[str, Any]], path: str | Path) -> None:
         return
     ep = np.array([h["epoch"] for h in history])
     k = len(history[0]["train_loss"])
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4), constrained_layout=True)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.12, top=0.9, wspace=0.2)
     ax = axes[0]
     for i in range(k):
         ax.plot(ep, [h["train_loss"][i] for h in history], color=f"C{i}", lw=1, label=f"train m{i}")
@@ -96,5 +100,7 @@ def plot_curves(history: list[dict[str, Any]], path: str | Path) -> None:
     kappa, omega = history[-1]["val"]["kappa"], history[-1]["val"]["omega"]
     ax.set(title=f"val termination (omega={omega}, kappa={kappa})", xlabel="epoch", ylim=(0, 1.02))
     ax.legend(fontsize=7)
-    fig.savefig(path, dpi=90)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

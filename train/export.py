@@ -18,6 +18,7 @@ import json
 import logging
 import subprocess
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,7 +128,11 @@ def export_model(model: Ensemble, metadata: dict[str, Any] | None = None) -> onn
     image = torch.zeros((1, s, s, 3), dtype=torch.uint8)
     subtask = torch.zeros((1,), dtype=torch.int64)
     buf = io.BytesIO()
-    with torch.no_grad():
+    # The legacy TorchScript exporter (dynamo=False): the torch.export one specialises the batch
+    # dimension of this model when traced with N = 1 and takes seconds longer. It warns that it
+    # is deprecated; that is known and not the user's concern.
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             model,
             (image, subtask),
@@ -191,9 +196,22 @@ def check_parity(
 
 
 def export(
-    run_dir: str | Path, out: str | Path, reference_frames: int = 1, tol: float = PARITY_TOL
+    run_dir: str | Path,
+    out: str | Path,
+    reference_frames: int = 1,
+    tol: float = PARITY_TOL,
+    omega: float | None = None,
+    kappa: int | None = None,
 ) -> ExportReport:
-    """Export the run in ``run_dir`` to ``out`` (ONNX), after the parity checks."""
+    """Export the run in ``run_dir`` to ``out`` (ONNX), after the parity checks.
+
+    ``omega`` / ``kappa`` override the run's termination rule written as the model's defaults
+    (deploy may still override them); None keeps the run's (the paper's 0.7 and 3).
+    """
+    if omega is not None and not 0.0 < omega <= 1.0:
+        raise ValueError(f"omega must be in (0, 1], got {omega}")
+    if kappa is not None and kappa < 1:
+        raise ValueError(f"kappa must be >= 1, got {kappa}")
     run_dir, out = Path(run_dir), Path(out)
     model, cfg, meta = load_run(run_dir)
     last = meta["history"][-1] if meta.get("history") else {}
@@ -213,8 +231,8 @@ def export(
         preprocess=cfg.preprocess.to_dict(),
         lambda_mm=cfg.lambda_mm,
         nu_mm=cfg.nu_mm,
-        omega=cfg.omega,
-        kappa=cfg.kappa,
+        omega=cfg.omega if omega is None else float(omega),
+        kappa=cfg.kappa if kappa is None else int(kappa),
         data_fingerprint=meta["data_fingerprint"],
         train=train_info,
     )

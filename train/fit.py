@@ -15,7 +15,7 @@ never stopped. The run directory holds::
     checkpoint.safetensors    weights, optimizer state, epoch, history (atomic; resumable)
     val_sample.safetensors    a few validation crops, for the export parity check
     metrics.json              per-epoch training and validation metrics, and the final ones
-    curves.png                training curves
+    curves.png                training curves (drawn when a call ends)
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -62,7 +63,7 @@ class FitConfig:
     model: ModelConfig = field(default_factory=ModelConfig)  # architecture, incl. k members
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)  # crop + colour crop
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # photometric only
-    epochs: int = 12  # passes over each member's training frames
+    epochs: int = 6  # passes over each member's training frames
     batch_size: int = 32  # frames per member per step
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to lr * lr_final)
     lr_final: float = 0.05  # final learning rate as a fraction of lr
@@ -223,14 +224,19 @@ def _summary(history: list[dict[str, Any]]) -> str:
 
     return (
         f"epoch {h['epoch']}: train loss {np.mean(h['train_loss']):.4f} | val ensemble angle"
-        f" {f(e['angle_mean_deg'], '.1f')} deg mean / {f(e['angle_median_deg'], '.1f')} median,"
+        f" {f(e['angle_mean_deg'], '.1f')} deg mean / {f(e['angle_median_deg'], '.1f')} median"
+        f" ({f(e['angle_far_mean_deg'], '.1f')} / {f(e['angle_far_median_deg'], '.1f')} beyond nu),"
         f" term P {f(e['precision'], '.3f')} R {f(e['recall'], '.3f')} | {h['time_s']:.1f} s"
     )
 
 
-def _write_outputs(run: Path, history: list[dict[str, Any]], extra: dict[str, Any]) -> None:
+def _write_outputs(
+    run: Path, history: list[dict[str, Any]], extra: dict[str, Any], plot: bool
+) -> None:
     doc = {"history": history, **extra}
     atomic_write_text(run / "metrics.json", json.dumps(doc, indent=1, sort_keys=True))
+    if not plot:
+        return
     try:
         plot_curves(history, run / "curves.png")
     except Exception:  # a plot must never kill a training run
@@ -301,7 +307,7 @@ def fit(cfg: FitConfig) -> FitResult:
     if cfg.stop_after is not None:
         end_epoch = min(end_epoch, start_epoch + cfg.stop_after)
     for epoch in range(start_epoch, end_epoch):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rng = np.random.default_rng([cfg.seed, epoch])
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
         torch.manual_seed(cfg.seed * 1_000_033 + epoch)  # dropout
@@ -341,6 +347,8 @@ def fit(cfg: FitConfig) -> FitResult:
                 "train_bce": (sums[2] / n).tolist(),
                 "val": val,
                 "time_s": dt,
+                "cpu_s": time.process_time() - c0,  # all threads; wall time suffers from load
+                "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             }
         )
         tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
@@ -357,7 +365,7 @@ def fit(cfg: FitConfig) -> FitResult:
             "split": store_ids,
         }
         save_checkpoint(ckpt_path, {**tensors, **opt_tensors}, meta)
-        _write_outputs(run, history, {"complete": epoch + 1 == cfg.epochs})
+        _write_outputs(run, history, {"complete": epoch + 1 == cfg.epochs}, plot=False)
         log.info("%s", _summary(history))
 
     final = history[-1]["val"] if history else {}
@@ -370,8 +378,10 @@ def fit(cfg: FitConfig) -> FitResult:
             "complete": complete,
             "final": final,
             "train_s_total": sum(h["time_s"] for h in history),
+            "train_cpu_s_total": sum(h.get("cpu_s", 0.0) for h in history),
             "frames": {"train_pool": int(len(pool)), "val": int(len(val_frames))},
         },
+        plot=True,
     )
     log.info(
         "run %s %s: %.1f s in this call (%.1f s training)",

@@ -1,8 +1,9 @@
 """Validation metrics per ensemble member and for the ensemble queried as in the paper.
 
 * Action: angle (degrees) between the predicted and the labelled corrective direction, over
-  frames whose label is a real direction (``moving``). The ensemble's action is the mean of the
-  members' actions.
+  frames whose label is a real direction (``moving``), and separately over those farther than
+  nu from the end (``angle_far_*``: near the end a 1 mm label may point along sub-millimetre
+  jitter). The ensemble's action is the mean of the members' actions.
 * Termination: precision and recall of "terminate" against the label phi. A member says
   terminate when its probability is at least omega; the ensemble when at least kappa members do
   (paper: omega = 0.7, kappa = 3). With fewer than kappa members, kappa = k is used.
@@ -59,13 +60,19 @@ def ensemble_terminate(p_term: np.ndarray, omega: float, kappa: int) -> np.ndarr
     return (p_term >= omega).sum(axis=0) >= min(kappa, k)
 
 
-def _action_stats(pred: np.ndarray, target: np.ndarray, moving: np.ndarray) -> dict[str, Any]:
-    err = angle_error_deg(pred[moving], target[moving])
+def _action_stats(
+    pred: np.ndarray, target: np.ndarray, moving: np.ndarray, term: np.ndarray
+) -> dict[str, Any]:
+    err = angle_error_deg(pred, target)
     mse = float(np.mean(np.sum((pred - target) ** 2, axis=-1))) if len(pred) else None
+    far = err[moving & ~term]  # farther than nu from the end: where the direction matters most
+    err = err[moving]
     return {
         "angle_mean_deg": float(err.mean()) if err.size else None,
         "angle_median_deg": float(np.median(err)) if err.size else None,
         "angle_within_30deg": float(np.mean(err <= 30.0)) if err.size else None,
+        "angle_far_mean_deg": float(far.mean()) if far.size else None,
+        "angle_far_median_deg": float(np.median(far)) if far.size else None,
         "action_mse": mse,
     }
 
@@ -94,20 +101,20 @@ def evaluate(
     for i in range(k):
         p = np.clip(p_term[i], eps, 1 - eps)
         bce = float(-np.mean(term * np.log(p) + (~term) * np.log(1 - p))) if len(p) else None
-        m = _action_stats(action[i], labels_action, moving)
+        m = _action_stats(action[i], labels_action, moving, term)
         m.update(binary_scores(p_term[i] >= omega, term))
         m["bce"] = bce
         members.append(m)
     ens_action = action.mean(axis=0)
     ens_term = ensemble_terminate(p_term, omega, kappa)
-    ens = _action_stats(ens_action, labels_action, moving)
+    ens = _action_stats(ens_action, labels_action, moving, term)
     ens.update(binary_scores(ens_term, term))
     per_subtask = {}
     for s, name in enumerate(subtask_names):
         sel = subtask == s
         if not sel.any():
             continue
-        d = _action_stats(ens_action[sel], labels_action[sel], moving[sel])
+        d = _action_stats(ens_action[sel], labels_action[sel], moving[sel], term[sel])
         d.update(binary_scores(ens_term[sel], term[sel]))
         d["frames"] = int(sel.sum())
         per_subtask[name] = d
