@@ -281,7 +281,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
-    except (StoreError, TerminalError, ImportError, ValueError) as e:  # ImportError: a missing backend
+    except (
+        StoreError,
+        TerminalError,
+        ImportError,
+        ValueError,
+    ) as e:  # ImportError: a missing backend
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -173,8 +173,14 @@ def main(argv: list[str] | None = None) -> int:
         elif a.cmd == "calibrate":
             from train.calibration import CalFitConfig, fit_calibration
 
-            cfg = CalFitConfig(data=a.data, out=a.out, window=a.window, members=a.members,
-                               steps=a.steps, seed=a.seed)
+            cfg = CalFitConfig(
+                data=a.data,
+                out=a.out,
+                window=a.window,
+                members=a.members,
+                steps=a.steps,
+                seed=a.seed,
+            )
             print(json.dumps(fit_calibration(cfg, progress=not a.no_progress)))
     except (StoreError, ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
         log.error("%s", e)
