@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--data", default="data/demos_A")
     ap.add_argument("--run", default="runs/regress_A_k4")
     ap.add_argument("--epochs", type=int, default=6)
-    ap.add_argument("--omega", type=float, default=0.9)
+    ap.add_argument("--omega", type=float, default=0.8)  # chosen on dev seeds 1000+
     ap.add_argument("--kappa", type=int, default=4)
     args = ap.parse_args()
     bin_ = Path(sys.executable).parent

@@ -75,4 +75,6 @@ def test_ivs_beats_uncal_on_instrument_b():
     assert uncal["transfer_success_rate"] < 0.6  # the test can fail: B is hard without vision
     assert ivs["transfer_success_rate"] >= 0.9, ivs
     assert ivs["transfer_success_rate"] >= uncal["transfer_success_rate"] + 0.3
-    assert ivs["pick"]["correction_timeouts"] + ivs["place"]["correction_timeouts"] <= 3
+    n = ivs["pick"]["corrections"] + ivs["place"]["corrections"]
+    timeouts = ivs["pick"]["correction_timeouts"] + ivs["place"]["correction_timeouts"]
+    assert timeouts <= 0.15 * n, f"{timeouts} of {n} corrections timed out"
