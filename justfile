@@ -39,7 +39,7 @@ train:
     .venv/bin/ivs-train fit --data {{store}} --out {{run}} --ensemble 4
 
 export:
-    .venv/bin/ivs-train export --run {{run}} --out {{model}}
+    .venv/bin/ivs-train export --run {{run}} --out {{model}} --omega 0.9 --kappa 4
 
 # Uncalibrated baseline on one instrument (reporting seeds start at 50000).
 eval-uncal instrument="A" trials="50" seed="50000":
@@ -66,3 +66,7 @@ snapshot:
 # Regenerate the committed CI regression model from data/demos_A.
 regress-model:
     {{py}} scripts/make_regress_model.py --data {{store}}
+
+# The paper's four tables in the simulator, from an empty folder (about 40 min on 2 cores).
+reproduce trials="50":
+    {{py}} scripts/reproduce.py --out out/reproduce --trials {{trials}}
