@@ -83,6 +83,7 @@ class CoarsePolicy:
         self.cfg = cfg or CoarseConfig()
         # CAL: maps where we want the tip to a command that should put it there.
         self.compensate = compensate
+        self.last_target: Pose | None = None  # where the last move wanted the tip
 
     def wait_idle(self) -> None:
         deadline = self.clock.now() + self.cfg.move_timeout_s
@@ -97,6 +98,7 @@ class CoarsePolicy:
 
     def goto(self, target: Pose, speed: float | None = None) -> Pose:
         """Move (compensated if calibrated) and wait. Returns the commanded pose."""
+        self.last_target = target
         cmd = self.compensate(target) if self.compensate else target
         applied = self.robot.move_to(cmd, speed or self.cfg.travel_speed_mm_s)
         self.wait_idle()

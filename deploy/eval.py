@@ -63,11 +63,12 @@ def run_one_trial(cfg: EvalConfig, seed: int) -> tuple[TrialResult, list[dict]]:
 
     def corrector(kind: str, peg: int, peg_xy: np.ndarray):
         if cfg.probe_tip_error:
+            tip, tgt = judge.tip_pose(), coarse.last_target
             probes.append(
                 {
                     "kind": kind,
                     "error_mm": judge.tip_error().tolist(),
-                    "cmd": [session.robot.commanded_pose().x, session.robot.commanded_pose().y],
+                    "target_error_mm": None if tgt is None else [tip.x - tgt.x, tip.y - tgt.y],
                 }
             )
         return inner(kind, peg, peg_xy) if inner else None
@@ -118,10 +119,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
 
 
 def tip_error_stats(probes: list[dict]) -> dict:
-    """True tip error at the end of approach: mean, p95, max (mm), per subtask and overall."""
+    """At the end of each approach: true tip vs encoder (``mean_mm``, p95, max) and true tip vs
+    where the planner wanted it (``target_mean_mm``, p95: what a calibration improves), per
+    subtask and overall."""
     out = {}
     for kind in ("pick", "place", "all"):
-        e = np.array([np.hypot(*p["error_mm"]) for p in probes if kind in ("all", p["kind"])])
+        sel = [p for p in probes if kind in ("all", p["kind"])]
+        e = np.array([np.hypot(*p["error_mm"]) for p in sel])
+        t = np.array([np.hypot(*p["target_error_mm"]) for p in sel if p.get("target_error_mm")])
         if len(e):
             out[kind] = {
                 "n": int(len(e)),
@@ -129,6 +134,9 @@ def tip_error_stats(probes: list[dict]) -> dict:
                 "p95_mm": float(np.percentile(e, 95)),
                 "max_mm": float(e.max()),
             }
+            if len(t):
+                out[kind]["target_mean_mm"] = float(t.mean())
+                out[kind]["target_p95_mm"] = float(np.percentile(t, 95))
     return out
 
 

@@ -341,6 +341,57 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
     return "\n".join(L) + "\n"
 
 
+def _bench_infer(out: Path) -> dict[int, float]:
+    """p99 latency (ms, one thread, onnxruntime, incl. preprocessing) per ensemble size."""
+    path = out / "bench_infer.json"
+    if not path.exists():
+        run(
+            sys.executable,
+            str(ROOT / "scripts" / "bench_infer.py"),
+            "--calls",
+            "500",
+            "--threads",
+            "1",
+            "--out",
+            str(path),
+        )
+    data = json.loads(path.read_text())
+    return {
+        r["k"]: r["p99_ms"]
+        for r in data["results"]
+        if r["backend"] == "onnxruntime" and r["threads"] == 1
+    }
+
+
+DIFFERENCES = """## Differences from the paper, and why
+
+- **CAL transfers across instruments here; on the real robot it did not** (Table 2, CAL_X on
+  the other instruments, marked (!)). The simulated instruments share one family of cable
+  errors: a dead band and friction lag along the direction of motion, isotropic, of 0.5–1.0 mm,
+  and gain errors of the same sign. A recurrent model that learns "the tip lags behind the
+  motion by about this much" therefore fixes most of another instrument's error too; the
+  remainder (the difference in lag and gain) is below the place tolerance of 2.35 mm most of
+  the time. The paper's instruments differed in ways this profile family cannot express (which
+  joints carry the backlash, hence its direction in the board frame; hysteresis that depends on
+  the roll history). CAL is still best or near best on its own instrument (≥ 95 %) and falls on
+  at least one other, and UNCAL is worst everywhere; CAL_A falling to 28 % on C, as in the paper,
+  is not reproduced. Making the dead band anisotropic and instrument-specific (a joint-space
+  play operator mapped to the board frame) is the next step for the world model.
+- **Fewer corrective updates than the paper** (Table 4): the approach error in this simulator
+  (mean 1.5–1.8 mm) sits at the low end of the real robot's 2–3.5 mm, each update commands a
+  full λ = 1 mm step that the simulated arm completes within the tick, and the termination rule
+  (ω = 0.9, all members agreeing, chosen on development seeds because the paper's ω = 0.7 with
+  κ = 3 stops at about ν = 2 mm here) ends corrections early. Correction distances are in the
+  paper's range; place corrections end on the 4 s time limit in about 5 % of cases, after which
+  the completion still runs (counted as `timeouts`).
+- **The ensemble ablation shows no clear drop at k = 1** (Table 3): in the paper, k = 1 ran faster and
+  was less robust; here compute never limits the 10 Hz loop, and a single member with the
+  strict ω already terminates safely.
+- **UNCAL pick success** is slightly above the paper's on B and C (no per-instrument pick numbers
+  in the paper); transfer success is within 5 points of the paper on all three instruments.
+"""
+
+
 def plots(out: Path, res: dict) -> None:
     import matplotlib
 
