@@ -81,6 +81,12 @@ class TrialResult:
         }
 
 
+def _unsafe(corr: dict | None) -> bool:
+    """A correction that faulted (NaN outputs, no frames) or was aborted: no completion.
+    A ``timeout`` still completes from where the tool is, as the coarse policy would."""
+    return corr is not None and corr.get("status") in ("fault", "aborted")
+
+
 def run_transfer(
     coarse: CoarsePolicy,
     clock: Clock,
@@ -99,6 +105,11 @@ def run_transfer(
     rec = TransferRecord(block_id, src_peg, dst_peg, False, None, 0.0)
     coarse.approach_pick(plan)
     corr = corrector("pick", src_peg, obs.pegs[src_peg]) if corrector else None
+    if _unsafe(corr):  # the visual servo faulted: hold, do not grasp blind
+        coarse.robot.hold()
+        rec.subtasks.append(SubtaskRecord("pick", block_id, src_peg, False, corr))
+        rec.time_s = clock.now() - t0
+        return rec
     coarse.complete_pick()
     rec.pick_ok = referee.pick_succeeded(block_id)
     rec.subtasks.append(SubtaskRecord("pick", block_id, src_peg, rec.pick_ok, corr))
@@ -109,6 +120,12 @@ def run_transfer(
     obs = perceive()
     coarse.approach_place(plan, obs.pegs[dst_peg])
     corr = corrector("place", dst_peg, obs.pegs[dst_peg]) if corrector else None
+    if _unsafe(corr):  # keep the block in the jaws rather than drop it blind
+        coarse.robot.hold()
+        rec.place_ok = False
+        rec.subtasks.append(SubtaskRecord("place", block_id, dst_peg, False, corr))
+        rec.time_s = clock.now() - t0
+        return rec
     coarse.complete_place()
     rec.place_ok = referee.place_succeeded(block_id, dst_peg)
     rec.subtasks.append(SubtaskRecord("place", block_id, dst_peg, rec.place_ok, corr))

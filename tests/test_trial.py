@@ -92,3 +92,29 @@ def test_unknown_instrument_is_a_clear_error(bad, capsys):
         == 2
     )
     assert "no instrument profile" in capsys.readouterr().err
+
+
+def test_a_faulted_correction_never_completes_blind():
+    from deploy.coarse import CoarsePolicy
+    from deploy.sim_backend import SimSession
+    from deploy.trial import run_transfer
+
+    s = SimSession.make("ideal", 4, render=False)
+    coarse = CoarsePolicy(s.robot, s.clock)
+    rec = run_transfer(
+        coarse, s.clock, s.perceive, s.referee, 0, 0, 6, lambda kind, peg, xy: {"status": "fault"}
+    )
+    assert not rec.pick_ok and rec.place_ok is None
+    assert s.world.judge.held_block() is None and not s.world.judge.is_down()  # never descended
+    rec = run_transfer(
+        coarse,
+        s.clock,
+        s.perceive,
+        s.referee,
+        1,
+        1,
+        7,
+        lambda kind, peg, xy: None if kind == "pick" else {"status": "aborted"},
+    )
+    assert rec.pick_ok and rec.place_ok is False
+    assert s.world.judge.held_block() == 1  # still in the jaws, not dropped
