@@ -41,8 +41,8 @@ train:
 export:
     .venv/bin/ivs-train export --run {{run}} --out {{model}} --omega 0.9 --kappa 4
 
-# Uncalibrated baseline on one instrument (reporting seeds start at 50000).
-eval-uncal instrument="A" trials="50" seed="50000":
+# Uncalibrated baseline on one instrument (UNCAL reporting seeds start at 70000).
+eval-uncal instrument="A" trials="50" seed="70000":
     .venv/bin/ivs-deploy eval --policy uncal --instrument {{instrument}} --trials {{trials}} --seed {{seed}} --json out/uncal_{{instrument}}.json
 
 eval-ivs instrument="A" trials="30" seed="60000":
@@ -57,7 +57,7 @@ bench-infer:
     {{py}} scripts/bench_infer.py
 
 # Calibration table of the uncalibrated baseline against the paper.
-calibrate-report trials="50" seed="50000":
+calibrate-report trials="50" seed="70000":
     {{py}} scripts/uncal_report.py --trials {{trials}} --seed {{seed}}
 
 snapshot:
@@ -67,6 +67,6 @@ snapshot:
 regress-model:
     {{py}} scripts/make_regress_model.py --data {{store}}
 
-# The paper's four tables in the simulator, from an empty folder (about 40 min on 2 cores).
+# The paper's four tables in the simulator, from an empty folder (about 30 min on 2 cores).
 reproduce trials="50":
     {{py}} scripts/reproduce.py --out out/reproduce --trials {{trials}}

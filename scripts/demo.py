@@ -76,8 +76,18 @@ def main() -> int:
         str(args.epochs),
     )
     # The termination rule chosen on development seeds for the simulator (see README).
-    run(str(BIN / "ivs-train"), "export", "--run", str(run_dir), "--out", str(model),
-        "--omega", "0.9", "--kappa", "4")
+    run(
+        str(BIN / "ivs-train"),
+        "export",
+        "--run",
+        str(run_dir),
+        "--out",
+        str(model),
+        "--omega",
+        "0.9",
+        "--kappa",
+        "4",
+    )
     rows = []
     for inst in ("A", "B", "C"):
         res = {}
