@@ -90,6 +90,13 @@ class Instrument:
         self.friction.max_bias = 0.0
         self.friction.max_force = profile.friction_lag_mm * k * TIP_MASS
         self.space.add(self.motor, self.node, self.tip, self.dead_band, self.cable, self.friction)
+        # Backlash lives in the joints, so in the board frame it can be stronger along one axis:
+        # the chain runs in a frame scaled by ``lag_cross_ratio`` across ``lag_axis_deg``.
+        a = math.radians(profile.lag_axis_deg)
+        rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        self._to_board = rot @ np.diag([1.0, profile.lag_cross_ratio]) @ rot.T
+        self._to_phys = np.linalg.inv(self._to_board)
+        self._iso = profile.lag_cross_ratio == 1.0
         self.noise = np.zeros(2)
         self.segment: Segment | None = None
         self.setpoint = np.array(pose, dtype=float)
@@ -110,7 +117,7 @@ class Instrument:
         """Put the arm at ``pose`` at rest, settled (no motion history). For scene setup only."""
         self.setpoint = np.array(pose, dtype=float)
         self.segment = None
-        target = self.static_map(self.setpoint, self.noise)
+        target = self.to_physics(self.static_map(self.setpoint, self.noise))
         for body in (self.motor, self.node, self.tip):
             body.position = (float(target[0]), float(target[1]))
             body.velocity = (0.0, 0.0)
@@ -154,15 +161,23 @@ class Instrument:
                 self.setpoint = seg.goal.copy()
                 self.noise = seg.noise_goal.copy()
                 self.segment = None
-        target = self.static_map(self.setpoint, self.noise)
+        target = self.to_physics(self.static_map(self.setpoint, self.noise))
         mp = self.motor.position
         self.motor.velocity = ((target[0] - mp.x) / self.dt, (target[1] - mp.y) / self.dt)
         self.space.step(self.dt)
 
     def tip_xy(self) -> np.ndarray:
         p = self.tip.position
-        return np.array([p.x, p.y])
+        return self.to_board(np.array([p.x, p.y]))
 
     def motor_xy(self) -> np.ndarray:
         p = self.motor.position
-        return np.array([p.x, p.y])
+        return self.to_board(np.array([p.x, p.y]))
+
+    # --- joint-space anisotropy ---------------------------------------------------------------
+    def to_physics(self, xy: np.ndarray) -> np.ndarray:
+        """Board frame -> the chain's frame, where the dead band and friction are isotropic."""
+        return xy if self._iso else self._to_phys @ xy
+
+    def to_board(self, xy: np.ndarray) -> np.ndarray:
+        return xy if self._iso else self._to_board @ xy

@@ -34,6 +34,8 @@ class InstrumentProfile:
     roll_offset_phase_deg: float  # direction of that offset at roll 0, from the jaw axis
     stretch: float  # gain error of the cables: tip = ref + (1 + stretch) (cmd - ref)
     stretch_ref_mm: tuple[float, float]  # point about which the gain acts (arm's base projection)
+    lag_axis_deg: float  # board-frame direction along which the dead band and lag act fully
+    lag_cross_ratio: float  # their strength across that axis (1 = isotropic)
     noise_mm: float  # std of the per-move random error for a move of >= noise_len_mm
     noise_len_mm: float  # moves shorter than this get proportionally less noise
 
@@ -76,6 +78,8 @@ _SPEC: dict[str, tuple[str, float, float]] = {
     "roll_offset_phase_deg": ("float", -360.0, 360.0),
     "stretch": ("float", -0.2, 0.2),
     "stretch_ref_mm": ("vec2", -500.0, 500.0),
+    "lag_axis_deg": ("float", -180.0, 180.0),
+    "lag_cross_ratio": ("float", 0.05, 1.0),
     "noise_mm": ("float", 0.0, 5.0),
     "noise_len_mm": ("float", 0.1, 200.0),
 }

@@ -168,3 +168,14 @@ def test_camera_frame_and_mapping():
     w.clock.sleep(0.2)
     f2 = w.camera.read()
     assert f2.seq > f.seq and f2.t > f.t
+
+
+def test_anisotropic_dead_band_acts_along_its_axis():
+    p = dataclasses.replace(_pure_backlash(0.5, 0.3), lag_axis_deg=0.0, lag_cross_ratio=0.2)
+    w = PegWorld(p, seed=0, render=False)
+    jump_x = _settle_error(w, Pose(70.0, 40.0))[0] - _settle_error(w, Pose(40.0, 40.0))[0]
+    jump_y = _settle_error(w, Pose(40.0, 55.0))[1] - _settle_error(w, Pose(40.0, 25.0))[1]
+    assert abs(jump_x) > 0.8
+    assert abs(jump_y) < 0.35 * abs(jump_x)
+    iso = PegWorld(_pure_backlash(0.5, 0.3), seed=0, render=False)
+    assert abs(_settle_error(iso, Pose(40.0, 55.0))[1]) > 0.3
