@@ -12,17 +12,7 @@ from .servo import ServoConfig, VisualServo
 
 log = logging.getLogger(__name__)
 
-_SERVO_KEYS = {f for f in ServoConfig.__dataclass_fields__}
-
-
-def load_policy(
-    model: str,
-    ensemble_size: int | None = None,
-    threads: int = 1,
-    omega: float | None = None,
-    kappa: int | None = None,
-) -> OnnxEnsemble:
-    return OnnxEnsemble(model, members=ensemble_size, threads=threads, omega=omega, kappa=kappa)
+_SERVO_KEYS = set(ServoConfig.__dataclass_fields__)
 
 
 def make_ivs_corrector(cfg: Any, session: Any):
@@ -32,9 +22,9 @@ def make_ivs_corrector(cfg: Any, session: Any):
     (omega, kappa and any ``ServoConfig`` field).
     """
     extra = dict(cfg.extra or {})
-    policy = load_policy(
+    policy = OnnxEnsemble(
         cfg.model,
-        cfg.ensemble_size,
+        members=cfg.ensemble_size,
         threads=int(extra.pop("threads", 1)),
         omega=extra.pop("omega", None),
         kappa=extra.pop("kappa", None),
@@ -56,7 +46,6 @@ def make_ivs_corrector(cfg: Any, session: Any):
             "distance_mm": d["distance_mm"],
             "faults": d["faults"],
             "cycle_p50_ms": d["timing"]["cycle"]["p50_ms"],
-            "net_mm": float(np.hypot(res.end.x - res.start.x, res.end.y - res.start.y)),
         }
 
     return corrector

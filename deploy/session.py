@@ -15,31 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from .coarse import CoarseConfig, CoarsePolicy, PickPlan, plan_pick
+from .coarse import PEGS_MM, CoarseConfig, CoarsePolicy, PickPlan
 from .servo import ServoConfig, VisualServo
 from .timing import CycleTimer
-from .trial import run_trial, summarize
+from .trial import pick, place, run_trial, summarize
 
 log = logging.getLogger(__name__)
-
-# FLS peg positions in the board frame (mm), as in the simulator; on the dVRK the board frame
-# is registered to the robot base frame by the camera/board registration (docs/DEPLOY.md).
-PEGS_MM = np.array(
-    [
-        (12.5, 13.75),
-        (12.5, 31.5),
-        (12.5, 49.25),
-        (41.7, 13.75),
-        (41.7, 31.5),
-        (41.7, 49.25),
-        (76.05, 5.95),
-        (59.2, 20.55),
-        (92.9, 20.55),
-        (59.2, 42.45),
-        (92.9, 42.45),
-        (76.05, 57.05),
-    ]
-)
 
 
 class Aborted(RuntimeError):
@@ -100,7 +81,6 @@ class RobotSession:
         self.counts = {"trials": 0, "subtasks": 0, "corrections": 0, "aborts": 0, "errors": 0}
         self.last: dict | None = None
         self._held: PickPlan | None = None
-        self._lock = threading.Lock()
 
     # --- helpers ------------------------------------------------------------------------------
     def _correct(self, kind: str, peg_xy: np.ndarray, abort: threading.Event) -> dict:
@@ -113,6 +93,10 @@ class RobotSession:
             raise Aborted("aborted during correction")
         return res.to_dict()
 
+    def _corrector(self, abort: threading.Event):
+        """The trial runner's corrector hook: a visual-servo correction on this backend."""
+        return lambda kind, peg, xy: self._correct(kind, xy, abort)
+
     def _job(self, abort: threading.Event, fn):
         self.clock.abort = abort
         try:
@@ -121,14 +105,12 @@ class RobotSession:
             return out
         except Aborted:
             self.counts["aborts"] += 1
-            self.robot.hold()
             self.last = {"status": "aborted"}
             return self.last
         except Exception:
             self.counts["errors"] += 1
-            self.robot.hold()
             raise
-        finally:
+        finally:  # every way out of a job leaves the robot holding
             self.clock.abort = None
             self.robot.hold()
 
@@ -146,7 +128,7 @@ class RobotSession:
                 self.perceive_fn,
                 self.referee,
                 int(seed),
-                lambda kind, peg, xy: self._correct(kind, xy, abort),
+                self._corrector(abort),
             )
             self.counts["trials"] += 1
             s = summarize("ivs", self.backend, int(seed), [trial], time.perf_counter() - t0)
@@ -167,32 +149,27 @@ class RobotSession:
                 if corr["status"] == "terminated":
                     (self.coarse.complete_pick if kind == "pick" else self.coarse.complete_place)()
                 return {"status": corr["status"], "correction": corr}
-            obs = self.perceive_fn()
+            corrector = self._corrector(abort)
             if kind == "pick":
                 if block is None:
                     raise ValueError("pick needs a block id")
-                b = next((b for b in obs.blocks if b.block_id == int(block)), None)
+                b = next((b for b in self.perceive_fn().blocks if b.block_id == int(block)), None)
                 if b is None or b.peg_id is None:
                     raise ValueError(f"block {block} is not on a peg")
-                plan = plan_pick(b.block_id, b.x, b.y, b.yaw)
-                self.coarse.approach_pick(plan)
-                corr = self._correct("pick", obs.pegs[b.peg_id], abort)
-                self.coarse.complete_pick()
-                ok = self.referee.pick_succeeded(b.block_id)
-                self._held = plan if ok else None
-                if not ok:
-                    self.coarse.abandon_pick()
-                return {"status": "done", "success": ok, "correction": corr}
+                sub, plan = pick(
+                    self.coarse, self.perceive_fn, self.referee, b.block_id, b.peg_id, corrector
+                )
+                self._held = plan if sub.success else None
+                return {"status": "done", "success": sub.success, "correction": sub.correction}
             if self._held is None:
                 raise ValueError("place needs a block in the jaws: run a pick first")
             if peg is None:
                 raise ValueError("place needs a peg id")
-            self.coarse.approach_place(self._held, obs.pegs[int(peg)])
-            corr = self._correct("place", obs.pegs[int(peg)], abort)
-            self.coarse.complete_place()
-            ok = self.referee.place_succeeded(self._held.block_id, int(peg))
+            sub = place(
+                self.coarse, self.perceive_fn, self.referee, self._held, int(peg), corrector
+            )
             self._held = None
-            return {"status": "done", "success": ok, "correction": corr}
+            return {"status": "done", "success": sub.success, "correction": sub.correction}
 
         return self._job(abort, go)
 

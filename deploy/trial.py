@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .coarse import CoarsePolicy, plan_pick
+from .coarse import CoarsePolicy, PickPlan, plan_pick
 from .interfaces import Clock
 
 log = logging.getLogger(__name__)
@@ -87,6 +87,50 @@ def _unsafe(corr: dict | None) -> bool:
     return corr is not None and corr.get("status") in ("fault", "aborted")
 
 
+def pick(
+    coarse: CoarsePolicy,
+    perceive: Callable[[], Observation],
+    referee: Referee,
+    block_id: int,
+    peg_id: int,
+    corrector: Corrector | None = None,
+) -> tuple[SubtaskRecord, PickPlan]:
+    """Approach, correct and grasp ``block_id`` on ``peg_id``; the plan is what the place needs."""
+    obs = perceive()
+    b = next(b for b in obs.blocks if b.block_id == block_id)
+    plan = plan_pick(block_id, b.x, b.y, b.yaw, coarse.cfg.preferred_roll)
+    coarse.approach_pick(plan)
+    corr = corrector("pick", peg_id, obs.pegs[peg_id]) if corrector else None
+    if _unsafe(corr):  # the visual servo faulted: hold, do not grasp blind
+        coarse.robot.hold()
+        return SubtaskRecord("pick", block_id, peg_id, False, corr), plan
+    coarse.complete_pick()
+    ok = referee.pick_succeeded(block_id)
+    if not ok:
+        coarse.abandon_pick()
+    return SubtaskRecord("pick", block_id, peg_id, ok, corr), plan
+
+
+def place(
+    coarse: CoarsePolicy,
+    perceive: Callable[[], Observation],
+    referee: Referee,
+    plan: PickPlan,
+    peg_id: int,
+    corrector: Corrector | None = None,
+) -> SubtaskRecord:
+    """Carry the block picked by ``plan`` above ``peg_id``, correct, and drop it."""
+    obs = perceive()
+    coarse.approach_place(plan, obs.pegs[peg_id])
+    corr = corrector("place", peg_id, obs.pegs[peg_id]) if corrector else None
+    if _unsafe(corr):  # keep the block in the jaws rather than drop it blind
+        coarse.robot.hold()
+        return SubtaskRecord("place", plan.block_id, peg_id, False, corr)
+    coarse.complete_place()
+    ok = referee.place_succeeded(plan.block_id, peg_id)
+    return SubtaskRecord("place", plan.block_id, peg_id, ok, corr)
+
+
 def run_transfer(
     coarse: CoarsePolicy,
     clock: Clock,
@@ -99,36 +143,14 @@ def run_transfer(
 ) -> TransferRecord:
     """Pick ``block_id`` from ``src_peg`` and place it on ``dst_peg``."""
     t0 = clock.now()
-    obs = perceive()
-    b = next(b for b in obs.blocks if b.block_id == block_id)
-    plan = plan_pick(block_id, b.x, b.y, b.yaw, coarse.cfg.preferred_roll)
     rec = TransferRecord(block_id, src_peg, dst_peg, False, None, 0.0)
-    coarse.approach_pick(plan)
-    corr = corrector("pick", src_peg, obs.pegs[src_peg]) if corrector else None
-    if _unsafe(corr):  # the visual servo faulted: hold, do not grasp blind
-        coarse.robot.hold()
-        rec.subtasks.append(SubtaskRecord("pick", block_id, src_peg, False, corr))
-        rec.time_s = clock.now() - t0
-        return rec
-    coarse.complete_pick()
-    rec.pick_ok = referee.pick_succeeded(block_id)
-    rec.subtasks.append(SubtaskRecord("pick", block_id, src_peg, rec.pick_ok, corr))
-    if not rec.pick_ok:
-        coarse.abandon_pick()
-        rec.time_s = clock.now() - t0
-        return rec
-    obs = perceive()
-    coarse.approach_place(plan, obs.pegs[dst_peg])
-    corr = corrector("place", dst_peg, obs.pegs[dst_peg]) if corrector else None
-    if _unsafe(corr):  # keep the block in the jaws rather than drop it blind
-        coarse.robot.hold()
-        rec.place_ok = False
-        rec.subtasks.append(SubtaskRecord("place", block_id, dst_peg, False, corr))
-        rec.time_s = clock.now() - t0
-        return rec
-    coarse.complete_place()
-    rec.place_ok = referee.place_succeeded(block_id, dst_peg)
-    rec.subtasks.append(SubtaskRecord("place", block_id, dst_peg, rec.place_ok, corr))
+    sub, plan = pick(coarse, perceive, referee, block_id, src_peg, corrector)
+    rec.subtasks.append(sub)
+    rec.pick_ok = sub.success
+    if rec.pick_ok:
+        sub = place(coarse, perceive, referee, plan, dst_peg, corrector)
+        rec.subtasks.append(sub)
+        rec.place_ok = sub.success
     rec.time_s = clock.now() - t0
     return rec
 

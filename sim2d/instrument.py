@@ -121,7 +121,6 @@ class Instrument:
         for body in (self.motor, self.node, self.tip):
             body.position = (float(target[0]), float(target[1]))
             body.velocity = (0.0, 0.0)
-        self.space.reindex_shapes_for_body(self.tip) if self.tip.shapes else None
 
     def move(
         self, goal: tuple[float, float, float], speed: float, roll_speed: float, t: float
@@ -143,8 +142,7 @@ class Instrument:
 
     def hold(self) -> None:
         """Stop the setpoint where it is."""
-        if self.segment is not None:
-            self.segment = None
+        self.segment = None
 
     def busy(self, t: float) -> bool:
         return self.segment is not None and not self.segment.done(t)

@@ -21,10 +21,9 @@ import numpy as np
 import torch
 from torch import nn
 
-log = logging.getLogger(__name__)
+from deploy.cal import FORMAT, FORMAT_VERSION  # the reader owns the format
 
-FORMAT = "ivs-calibration-model"
-FORMAT_VERSION = 1
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -69,13 +68,13 @@ class CalNet(nn.Module):
         d = torch.cat([torch.zeros_like(d[:, :1]), d], dim=1) / 10.0
         return torch.cat([rel, torch.sin(roll), torch.cos(roll), d], dim=-1)
 
+    def member(self, k: int, hist: torch.Tensor) -> torch.Tensor:
+        """Member ``k``'s predicted tip (N, 2) after the last command of ``hist``."""
+        h, _ = self.lstms[k](self.features(hist))
+        return hist[:, -1, :2] + self.heads[k](h[:, -1]) * self.err_scale
+
     def forward(self, hist: torch.Tensor) -> torch.Tensor:
-        f = self.features(hist)
-        outs = []
-        for lstm, head in zip(self.lstms, self.heads, strict=True):
-            h, _ = lstm(f)
-            outs.append(hist[:, -1, :2] + head(h[:, -1]) * self.err_scale)
-        return torch.stack(outs, dim=0)
+        return torch.stack([self.member(k, hist) for k in range(len(self.lstms))], dim=0)
 
 
 def windows(cmd: np.ndarray, tip: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -112,8 +111,7 @@ def fit_calibration(cfg: CalFitConfig, progress: bool = True) -> dict:
         loss = 0.0
         for k in range(cfg.members):
             b = torch.tensor(rng.integers(0, len(tr_h), cfg.batch))
-            pred = net.lstms[k](net.features(tr_h[b]))[0][:, -1]
-            pred = tr_h[b][:, -1, :2] + net.heads[k](pred) * net.err_scale
+            pred = net.member(k, tr_h[b])
             loss = loss + ((pred - tr_t[b]) ** 2).sum(-1).mean()
         opt.zero_grad()
         loss.backward()
