@@ -8,8 +8,8 @@ Chain (top-down, x-y only):
 - The *setpoint* is what the controller commanded, interpolated along a minimum-jerk path; the
   encoders report it (forward kinematics from the motors does not see the cables).
 - The *static map* adds the effects that depend only on where the arm is: a fixed offset, an
-  offset that turns with the tool's roll, a gain error (cable stretch) about a reference point,
-  and a small random error per move.
+  offset that turns with the tool's roll, a gain error about a reference point (cable stretch,
+  optionally with a small rotation, ``skew_deg``), and a small random error per move.
 - The *node* hangs on the motor through a slide joint of max length r: the dead band (backlash).
 - The *tip* hangs on the node through a spring (cable compliance) and is held by Coulomb friction
   (a pivot joint to the static body with ``max_bias = 0`` and ``max_force = F``, pymunk's tank
@@ -97,6 +97,10 @@ class Instrument:
         self._to_board = rot @ np.diag([1.0, profile.lag_cross_ratio]) @ rot.T
         self._to_phys = np.linalg.inv(self._to_board)
         self._iso = profile.lag_cross_ratio == 1.0
+        # A small rotation of the workspace about the stretch reference (base registration).
+        b = math.radians(profile.skew_deg)
+        skew = np.array([[math.cos(b), -math.sin(b)], [math.sin(b), math.cos(b)]])
+        self._gain = None if b == 0.0 else (1.0 + profile.stretch) * skew - np.eye(2)
         self.noise = np.zeros(2)
         self.segment: Segment | None = None
         self.setpoint = np.array(pose, dtype=float)
@@ -110,7 +114,9 @@ class Instrument:
         ref = np.asarray(p.stretch_ref_mm)
         phase = setpoint[2] + math.radians(p.roll_offset_phase_deg)
         roll_off = p.roll_offset_mm * np.array([math.cos(phase), math.sin(phase)])
-        return xy + np.asarray(p.static_offset_mm) + roll_off + p.stretch * (xy - ref) + noise
+        # Gain error about the reference: (1 + stretch) R(skew) - I (just stretch without skew).
+        gain = p.stretch * (xy - ref) if self._gain is None else self._gain @ (xy - ref)
+        return xy + np.asarray(p.static_offset_mm) + roll_off + gain + noise
 
     # --- commands -----------------------------------------------------------------------------
     def teleport(self, pose: tuple[float, float, float]) -> None:

@@ -34,10 +34,12 @@ class InstrumentProfile:
     roll_offset_phase_deg: float  # direction of that offset at roll 0, from the jaw axis
     stretch: float  # gain error of the cables: tip = ref + (1 + stretch) (cmd - ref)
     stretch_ref_mm: tuple[float, float]  # point about which the gain acts (arm's base projection)
-    lag_axis_deg: float  # board-frame direction along which the dead band and lag act fully
-    lag_cross_ratio: float  # their strength across that axis (1 = isotropic)
     noise_mm: float  # std of the per-move random error for a move of >= noise_len_mm
     noise_len_mm: float  # moves shorter than this get proportionally less noise
+    # Optional (defaults reproduce the older isotropic, unrotated profiles):
+    lag_axis_deg: float = 0.0  # board-frame direction along which the dead band and lag act fully
+    lag_cross_ratio: float = 1.0  # their strength across that axis (1 = isotropic)
+    skew_deg: float = 0.0  # rotation of the workspace about stretch_ref (base registration error)
 
     def scaled(self, factor: float, name: str | None = None) -> InstrumentProfile:
         """All cable effects multiplied by ``factor`` (stiffness and reference point kept)."""
@@ -50,6 +52,7 @@ class InstrumentProfile:
             static_offset_mm=(self.static_offset_mm[0] * factor, self.static_offset_mm[1] * factor),
             roll_offset_mm=self.roll_offset_mm * factor,
             stretch=self.stretch * factor,
+            skew_deg=self.skew_deg * factor,
             noise_mm=self.noise_mm * factor,
         )
 
@@ -78,11 +81,14 @@ _SPEC: dict[str, tuple[str, float, float]] = {
     "roll_offset_phase_deg": ("float", -360.0, 360.0),
     "stretch": ("float", -0.2, 0.2),
     "stretch_ref_mm": ("vec2", -500.0, 500.0),
-    "lag_axis_deg": ("float", -180.0, 180.0),
-    "lag_cross_ratio": ("float", 0.05, 1.0),
     "noise_mm": ("float", 0.0, 5.0),
     "noise_len_mm": ("float", 0.1, 200.0),
+    "lag_axis_deg": ("float", -180.0, 180.0),
+    "lag_cross_ratio": ("float", 0.05, 1.0),
+    "skew_deg": ("float", -10.0, 10.0),
 }
+# Fields a profile may leave out; the defaults are those of the dataclass.
+_OPTIONAL = {"lag_axis_deg", "lag_cross_ratio", "skew_deg"}
 
 
 def _check(path: str, key: str, value: object) -> object:
@@ -128,10 +134,10 @@ def parse_profile(text: str, path: str = "<string>") -> InstrumentProfile:
     unknown = set(table) - set(_SPEC)
     if unknown:
         raise ProfileError(f"{path}: unknown field(s) {sorted(unknown)} in [instrument]")
-    missing = [k for k in _SPEC if k not in table]
+    missing = [k for k in _SPEC if k not in table and k not in _OPTIONAL]
     if missing:
         raise ProfileError(f"{path}: missing field(s) {missing} in [instrument]")
-    values = {k: _check(path, k, table[k]) for k in _SPEC}
+    values = {k: _check(path, k, table[k]) for k in _SPEC if k in table}
     return InstrumentProfile(**values)  # type: ignore[arg-type]
 
 

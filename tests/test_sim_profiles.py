@@ -44,6 +44,8 @@ def _text(**over):
         ({"noise_mm": '"high"'}, ["noise_mm", "number"]),
         ({"static_offset_mm": "[1.0]"}, ["static_offset_mm", "two numbers"]),
         ({"dead_band_mm": "nan"}, ["dead_band_mm", "out of range"]),
+        ({"skew_deg": "45.0"}, ["skew_deg", "out of range"]),
+        ({"lag_cross_ratio": "0.0"}, ["lag_cross_ratio", "out of range"]),
     ],
 )
 def test_bad_fields_are_named(over, words):
@@ -62,3 +64,21 @@ def test_unknown_field_and_missing_file():
         load_profile("no_such_instrument")
     with pytest.raises(ProfileError, match="not valid TOML"):
         parse_profile("[instrument\n", "y.toml")
+
+
+def test_anisotropy_fields_are_optional_with_isotropic_defaults():
+    """Profiles written before the joint-space fields existed still load, unchanged in meaning."""
+    text = _text(lag_axis_deg=None, lag_cross_ratio=None, skew_deg=None)
+    assert "skew_deg" not in text and "lag_axis_deg" not in text
+    p = parse_profile(text, "old.toml")
+    assert (p.lag_axis_deg, p.lag_cross_ratio, p.skew_deg) == (0.0, 1.0, 0.0)
+    assert p.dead_band_mm == load_profile("A").dead_band_mm
+
+
+def test_shipped_instruments_differ_in_kind():
+    """A, B and C are not one family scaled: their gain errors and lag axes differ in sign/angle
+    (what lets a calibration fitted to one fail on another, as on the real robot)."""
+    a, b, c = (load_profile(n) for n in "ABC")
+    assert len({(p.lag_axis_deg, p.lag_cross_ratio) for p in (a, b, c)}) == 3
+    assert min(p.stretch for p in (a, b, c)) < 0 < max(p.stretch for p in (a, b, c))
+    assert min(p.skew_deg for p in (a, b, c)) < 0 < max(p.skew_deg for p in (a, b, c))

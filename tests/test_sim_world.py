@@ -179,3 +179,19 @@ def test_anisotropic_dead_band_acts_along_its_axis():
     assert abs(jump_y) < 0.35 * abs(jump_x)
     iso = PegWorld(_pure_backlash(0.5, 0.3), seed=0, render=False)
     assert abs(_settle_error(iso, Pose(40.0, 55.0))[1]) > 0.3
+
+
+def test_skew_rotates_displacements_about_the_reference():
+    """A base rotation error: a move of d mm shows up turned by skew_deg at the tip."""
+    p = dataclasses.replace(load_profile("ideal"), name="sk", skew_deg=2.0, stretch=0.01)
+    w = PegWorld(p, seed=0, render=False)
+    ref = np.asarray(p.stretch_ref_mm)
+    w.robot.move_to(Pose(float(ref[0]), float(ref[1])))
+    w.clock.sleep(6.0)
+    start = w.judge.tip_pose().xy()
+    assert np.allclose(start, ref, atol=0.02)  # no gain error at the reference point
+    w.robot.move_to(Pose(float(ref[0]) + 30.0, float(ref[1])))
+    w.clock.sleep(6.0)
+    moved = w.judge.tip_pose().xy() - start
+    b = math.radians(2.0)
+    assert np.allclose(moved, 1.01 * 30.0 * np.array([math.cos(b), math.sin(b)]), atol=0.03)

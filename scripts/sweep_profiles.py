@@ -1,0 +1,117 @@
+"""Cross table of candidate instrument profiles: UNCAL and every CAL_X on every instrument.
+
+A development tool for calibrating simulated instruments against the paper's Table 2. Given a
+folder of profile TOMLs (one per instrument), it records calibration motion and fits CAL for
+each, then evaluates UNCAL and CAL_X on every instrument over *development* seeds. The tip error
+after the coarse approach is printed too (the brief's real instruments: mean 2.0-3.5 mm).
+
+    python scripts/sweep_profiles.py --profiles sim2d/profiles --names A B C --trials 20
+
+Never point ``--seed`` at reporting seeds (60000+); the default is in the development range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+PAPER = {
+    "A": {"UNCAL": 72.6, "CAL_A": 97.5, "CAL_B": 48.1, "CAL_C": 55.2},
+    "B": {"UNCAL": 31.3, "CAL_A": 58.5, "CAL_B": 98.3, "CAL_C": 67.0},
+    "C": {"UNCAL": 47.2, "CAL_A": 27.8, "CAL_B": 81.6, "CAL_C": 97.4},
+}
+
+
+def _calibrate(job: tuple[str, str, int, int]) -> tuple[str, dict]:
+    profile, out, seed, steps = job
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    from collect.fiducial import FiducialConfig, record, save
+    from train.calibration import CalFitConfig, fit_calibration
+
+    data = Path(out).with_suffix(".npz")
+    save(record(FiducialConfig(instrument=profile, samples=1800, seed=seed), progress=False), data)
+    report = fit_calibration(CalFitConfig(data=str(data), out=out, steps=steps), progress=False)
+    return out, report
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--profiles", type=Path, required=True, help="folder with NAME.toml files")
+    ap.add_argument("--names", nargs="+", default=["A", "B", "C"])
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=3000, help="development seeds only")
+    ap.add_argument("--cal-seed", type=int, default=4000)
+    ap.add_argument("--steps", type=int, default=1500, help="CAL training steps")
+    ap.add_argument(
+        "--work", type=Path, default=None, help="scratch folder (default: profiles/_sweep)"
+    )
+    args = ap.parse_args()
+    if args.seed >= 50000 or args.cal_seed >= 50000:
+        raise SystemExit("sweep seeds must be development seeds (< 50000)")
+    from deploy.eval import EvalConfig, evaluate
+
+    work = args.work or args.profiles / "_sweep"
+    work.mkdir(parents=True, exist_ok=True)
+    paths = {n: str(args.profiles / f"{n}.toml") for n in args.names}
+    t0 = time.perf_counter()
+    jobs = [
+        (paths[n], str(work / f"cal_{n}.onnx"), args.cal_seed + 10 * i, args.steps)
+        for i, n in enumerate(args.names)
+    ]
+    cal_err = {}
+    with ProcessPoolExecutor(2) as ex:
+        for out, rep in ex.map(_calibrate, jobs):
+            cal_err[Path(out).stem[4:]] = rep
+    table: dict[str, dict] = {}
+    for inst in args.names:
+        row = {}
+        s, _ = evaluate(
+            EvalConfig(policy="uncal", instrument=paths[inst], trials=args.trials, seed=args.seed),
+            progress=False,
+        )
+        row["UNCAL"] = s
+        for cal in args.names:
+            s, _ = evaluate(
+                EvalConfig(
+                    policy="cal",
+                    instrument=paths[inst],
+                    trials=args.trials,
+                    seed=args.seed,
+                    calibration=str(work / f"cal_{cal}.onnx"),
+                ),
+                progress=False,
+            )
+            row[f"CAL_{cal}"] = s
+        table[inst] = row
+    cols = ["UNCAL"] + [f"CAL_{n}" for n in args.names]
+    print(f"\n{args.trials} trials per cell, seeds {args.seed}+, {time.perf_counter() - t0:.0f} s")
+    print("transfer % (paper)          " + "  ".join(f"{c:>14}" for c in cols))
+    for inst, row in table.items():
+        cells = []
+        for c in cols:
+            p = PAPER.get(inst, {}).get(c)
+            cells.append(
+                f"{100 * row[c]['transfer_success_rate']:6.1f} ({p if p is not None else '-':>4})"
+            )
+        te = row["UNCAL"]["tip_error"]["all"]
+        print(
+            f"{inst:>4} pick {100 * row['UNCAL']['pick_success_rate']:5.1f} "
+            f"tip {te['mean_mm']:.2f}/{te['p95_mm']:.2f}  " + "  ".join(f"{c:>14}" for c in cells)
+        )
+    for n, rep in cal_err.items():
+        print(f"CAL_{n}: {json.dumps({k: v for k, v in rep.items() if 'mm' in k})}")
+    summary = {
+        inst: {c: row[c]["transfer_success_rate"] for c in cols} for inst, row in table.items()
+    }
+    (work / "table.json").write_text(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()
