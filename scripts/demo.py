@@ -1,7 +1,7 @@
 """The main job on the simulator at a small budget: collect, train, export, evaluate IVS against
 the uncalibrated baseline on instruments A, B and C, print the table.
 
-    python scripts/demo.py [--out out/demo] [--reps 6] [--epochs 10] [--trials 4]
+    python scripts/demo.py [--out out/demo] [--reps 8] [--epochs 10] [--trials 10]
 
 Small budgets make this a smoke run of the whole pipeline (under 10 minutes on 2 cores); the
 paper-sized numbers come from `just collect-sim`, `just train`, `just export`, `just eval-ivs`.
@@ -30,9 +30,9 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--out", type=Path, default=Path("out/demo"))
-    ap.add_argument("--reps", type=int, default=6, help="demos per peg and subtask")
+    ap.add_argument("--reps", type=int, default=8, help="demos per peg and subtask")
     ap.add_argument("--epochs", type=int, default=10)
-    ap.add_argument("--trials", type=int, default=4, help="trials per instrument and policy")
+    ap.add_argument("--trials", type=int, default=10, help="trials per instrument and policy")
     ap.add_argument("--seed", type=int, default=60000, help="first evaluation seed")
     ap.add_argument("--fresh", action="store_true", help="delete --out first")
     args = ap.parse_args()
