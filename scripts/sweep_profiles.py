@@ -7,7 +7,7 @@ after the coarse approach is printed too (the brief's real instruments: mean 2.0
 
     python scripts/sweep_profiles.py --profiles sim2d/profiles --names A B C --trials 20
 
-Never point ``--seed`` at reporting seeds (60000+); the default is in the development range.
+Only development seeds are accepted (below 50000; reporting seeds start at 60000).
 """
 
 from __future__ import annotations
@@ -19,10 +19,12 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from reproduce import PAPER_T2  # scripts/ is on sys.path when this runs as a script
+
+# The paper's Table 2 by column name (IVS_A, the last column, is not part of a sweep).
 PAPER = {
-    "A": {"UNCAL": 72.6, "CAL_A": 97.5, "CAL_B": 48.1, "CAL_C": 55.2},
-    "B": {"UNCAL": 31.3, "CAL_A": 58.5, "CAL_B": 98.3, "CAL_C": 67.0},
-    "C": {"UNCAL": 47.2, "CAL_A": 27.8, "CAL_B": 81.6, "CAL_C": 97.4},
+    inst: dict(zip(("UNCAL", "CAL_A", "CAL_B", "CAL_C"), row, strict=False))
+    for inst, row in PAPER_T2.items()
 }
 
 

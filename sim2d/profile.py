@@ -87,8 +87,10 @@ _SPEC: dict[str, tuple[str, float, float]] = {
     "lag_cross_ratio": ("float", 0.05, 1.0),
     "skew_deg": ("float", -10.0, 10.0),
 }
-# Fields a profile may leave out; the defaults are those of the dataclass.
-_OPTIONAL = {"lag_axis_deg", "lag_cross_ratio", "skew_deg"}
+# Fields a profile may leave out: those with a default in the dataclass.
+_OPTIONAL = {
+    f.name for f in dataclasses.fields(InstrumentProfile) if f.default is not dataclasses.MISSING
+}
 
 
 def _check(path: str, key: str, value: object) -> object:
