@@ -183,4 +183,4 @@ def test_importable_without_torch() -> None:
 def _repo_root() -> str:
     from pathlib import Path
 
-    return str(Path(__file__).resolve().parent.parent)
+    return str(Path(__file__).resolve().parents[2])

@@ -17,7 +17,7 @@ import pytest
 
 from deploy.eval import EvalConfig, evaluate
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
 MODEL = ASSETS / "regress_A_k4.onnx"
 SIDECAR = ASSETS / "regress_A_k4.json"
 SEED = 90000  # regression seeds: never used for tuning

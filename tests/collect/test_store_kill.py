@@ -27,7 +27,7 @@ TARGET = 14
 def _spawn(path: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "collect.synthetic", str(path), "--episodes", str(TARGET)]
     cmd += ["--height", str(H), "--width", str(W)]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1])
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[2])
 
 
 def _committed_lines(out: str) -> list[int]:
@@ -79,7 +79,7 @@ def test_sigkill_the_sim_collector_and_resume(tmp_path: Path) -> None:
     path = tmp_path / "killed"
     cmd = [sys.executable, "-m", "collect.cli", "sim", "--out", str(path), "--reps", "1",
            "--pegs", "0,1,6", "--seed", "3", "--no-progress"]  # fmt: skip
-    child = subprocess.Popen(cmd, cwd=Path(__file__).parents[1], stdout=subprocess.DEVNULL,
+    child = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2], stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)  # fmt: skip
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and child.poll() is None:

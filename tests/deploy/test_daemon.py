@@ -369,7 +369,7 @@ def test_sigterm_shuts_down_cleanly_with_robot_holding(tmp_path: Path) -> None:
             """
         )
     )
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     proc = subprocess.Popen(
         [sys.executable, str(script)], stderr=subprocess.PIPE, text=True, env=env
     )
