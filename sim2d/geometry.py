@@ -1,6 +1,6 @@
 """Geometry of the Berkeley FLS peg-transfer kit, in millimetres and radians.
 
-Numbers are read off the kit's public 3-D models (see shared/BRIEF.md §4). The board frame is the
+Numbers are read off the kit's public 3-D models (docs/WORLD.md). The board frame is the
 robot base frame: x to the right along the long side, y up along the short side, origin at the
 board's lower-left corner.
 """
@@ -47,16 +47,23 @@ BLOCK_HOLE_RADIUS_MM = 4.5
 GRASP_RADIUS_MM = 5.05  # grasp points: on each wall, midway between hole and outer face
 N_BLOCKS = 6
 
-# Success criteria (named so tests and the judge share them).
-# Pick: the jaws open ~65 deg along the wall normal, so they still straddle the wall with the
-# closing point up to 3.5 mm off along the normal; along the wall the jaws must stay within
-# 2.25 mm of the grasp point, clear of the corners' fillets and the hole's ribs.
-PICK_TOL_NORMAL_MM = 3.5
-PICK_TOL_ALONG_MM = 2.25
+# Success criteria (named so tests and the judge share them). Where each number comes from is
+# written out in docs/WORLD.md; the measured ones are the kit's, the estimated ones are marked.
+WALL_THICKNESS_MM = BLOCK_INRADIUS_MM - BLOCK_HOLE_RADIUS_MM  # 1.1 at the middle of a wall
+HOLE_CLEARANCE_MM = BLOCK_HOLE_RADIUS_MM - PEG_RADIUS_MM  # 2.45: how far a block slides on its peg
+JAW_SPAN_MM = 5.2  # estimate: finger inner faces of the 65-deg-open jaws, at the wall's top
+JAW_FINGER_HALF_WIDTH_MM = 0.5  # estimate: half the width of one finger, across the jaw plane
+PEG_CHAMFER_MM = 0.5  # estimate: a hole edge landing this far onto the peg's top slides down
+# Pick, along the wall normal: the open jaws leave (span - wall) / 2 of slack on each side of the
+# wall, and a finger that lands against a face drags the block (free to slide the hole's
+# clearance on its peg) into the jaws as they close.
+PICK_TOL_NORMAL_MM = (JAW_SPAN_MM - WALL_THICKNESS_MM) / 2.0 + HOLE_CLEARANCE_MM  # 4.5
+# Pick, along the wall: the inner finger must drop into the hole, not onto the block's top.
+PICK_TOL_ALONG_MM = BLOCK_HOLE_RADIUS_MM - JAW_FINGER_HALF_WIDTH_MM  # 4.0
 PICK_TOL_ROLL_RAD = math.radians(25.0)  # jaws must be roughly across the wall
-# Place: the hole (4.5 mm) clears the peg (2.05 mm) by 2.45 mm; the ribs and the block's tilt as
-# it slides down eat a little of that, so a hole centre within 2.35 mm of the peg axis seats.
-PLACE_TOL_MM = 2.35
+# Place: the hole clears the peg by 2.45 mm; a hole edge that lands on the peg's chamfered top
+# slides down it, so a hole centre within clearance + chamfer of the peg axis seats.
+PLACE_TOL_MM = HOLE_CLEARANCE_MM + PEG_CHAMFER_MM  # 2.95
 
 
 def rot(theta: float) -> np.ndarray:

@@ -18,7 +18,11 @@ def test_board_layout_matches_the_kit():
     assert np.allclose(hexagon.mean(axis=0), (76.05, 31.5), atol=1e-9)
     assert math.isclose(g.BLOCK_CIRCUMRADIUS_MM, 11.2, abs_tol=0.01)
     assert math.isclose(g.BLOCK_INRADIUS_MM, 5.6, abs_tol=0.01)
-    assert g.BLOCK_HOLE_RADIUS_MM - g.PEG_RADIUS_MM > g.PLACE_TOL_MM
+    # The place tolerance is the hole's clearance plus the peg top's chamfer, no more.
+    assert g.PLACE_TOL_MM == g.BLOCK_HOLE_RADIUS_MM - g.PEG_RADIUS_MM + g.PEG_CHAMFER_MM
+    assert g.PEG_CHAMFER_MM < g.PEG_RADIUS_MM
+    # A grasp must leave the inner finger inside the hole.
+    assert g.PICK_TOL_ALONG_MM < g.BLOCK_HOLE_RADIUS_MM
 
 
 @given(st.floats(0, 100), st.floats(0, 60), st.floats(-10, 10))

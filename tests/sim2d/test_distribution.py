@@ -1,0 +1,106 @@
+"""Instrument distributions: parsing, refusal of bad files, reproducible and valid draws."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim2d import PegWorld
+from sim2d.distribution import (
+    DistributionError,
+    load_distribution,
+    parse_distribution,
+    write_draws,
+)
+from sim2d.profile import load_profile
+
+BASE = """
+[distribution]
+name = "t"
+description = "test"
+{scale}
+
+[fields]
+dead_band_mm = {{ uniform = [0.2, 1.0] }}
+friction_lag_mm = 0.4
+cable_stiffness = 2500.0
+static_offset_mm = {{ polar = {{ magnitude = [1.0, 2.0], direction_deg = [0.0, 360.0] }} }}
+roll_offset_mm = {{ loguniform = [0.5, 2.0] }}
+roll_offset_phase_deg = {{ choice = [0.0, 90.0] }}
+stretch = {{ signed = [0.01, 0.04] }}
+stretch_ref_mm = [50.7, 31.5]
+noise_mm = 0.3
+noise_len_mm = 10.0
+{extra}
+"""
+
+
+def _dist(scale: str = "", extra: str = ""):
+    return parse_distribution(BASE.format(scale=scale, extra=extra), "t.toml")
+
+
+def test_draws_are_reproducible_valid_and_cover_the_ranges() -> None:
+    d = _dist()
+    a, b = d.draws(7, 40), d.draws(7, 40)
+    assert [p.to_toml() for p in a] == [p.to_toml() for p in b]
+    assert d.draw(7, 3).to_toml() == a[3].to_toml()  # an index does not depend on the others
+    assert d.draw(8, 3).to_toml() != a[3].to_toml()
+    bands = np.array([p.dead_band_mm for p in a])
+    assert bands.min() >= 0.2 and bands.max() <= 1.0 and bands.std() > 0.1
+    mags = [math.hypot(*p.static_offset_mm) for p in a]
+    assert min(mags) >= 1.0 - 1e-9 and max(mags) <= 2.0 + 1e-9
+    signs = {math.copysign(1, p.stretch) for p in a}
+    assert signs == {-1.0, 1.0}
+    assert all(0.01 <= abs(p.stretch) <= 0.04 for p in a)
+    assert {p.roll_offset_phase_deg for p in a} == {0.0, 90.0}
+    assert all(p.name.startswith("t-7-") for p in a)
+
+
+def test_scale_multiplies_the_cable_effects() -> None:
+    fixed = _dist()
+    doubled = _dist(scale="scale = 2.0")
+    p, q = fixed.draw(1, 0), doubled.draw(1, 0)
+    assert q.dead_band_mm == pytest.approx(2 * p.dead_band_mm)
+    assert q.stretch == pytest.approx(2 * p.stretch)
+    assert q.cable_stiffness == p.cable_stiffness
+
+
+@pytest.mark.parametrize(
+    ("extra", "scale", "needle"),
+    [
+        ("skew_deg = { uniform = [1.0, 0.5] }", "", "lo <= hi"),
+        ("skew_deg = { gaussian = [0.0, 1.0] }", "", "unknown rule"),
+        ("skew_deg = { uniform = [0.0, 30.0] }", "", "skew_deg"),  # leaves the profile's range
+        ("bogus = 1.0", "", "unknown field"),
+        ("skew_deg = [1.0, 2.0]", "", "two-vectors"),
+        ("", "scale = { uniform = [1.0, 20.0] }", "out of range"),  # 20x dead band > 5 mm
+    ],
+)
+def test_bad_files_are_refused_naming_the_problem(extra: str, scale: str, needle: str) -> None:
+    with pytest.raises(DistributionError, match=needle):
+        _dist(scale=scale, extra=extra)
+
+
+def test_a_missing_field_is_named() -> None:
+    text = BASE.format(scale="", extra="").replace("noise_mm = 0.3\n", "")
+    with pytest.raises(DistributionError, match="noise_mm"):
+        parse_distribution(text, "t.toml")
+
+
+def test_shipped_distribution_draws_instruments_the_world_runs(tmp_path) -> None:
+    d = load_distribution("lnd_1to2x")
+    paths = write_draws(d, seed=5, n=3, out=tmp_path)
+    assert len(paths) == 3
+    for p in paths:
+        prof = load_profile(p)  # a written draw is an ordinary profile file
+        assert prof.to_toml() == d.draw(5, int(p.stem.rsplit("-", 1)[1])).to_toml()
+    w = PegWorld(str(paths[0]), seed=0, render=False)
+    w.clock.sleep(0.5)
+    assert np.all(np.isfinite(w.judge.tip_error()))
+
+
+def test_unknown_distribution_name_is_refused() -> None:
+    with pytest.raises(DistributionError, match="no instrument distribution"):
+        load_distribution("nope")
