@@ -29,6 +29,10 @@ class SimStageConfig:
     """How the simulator stages a trial."""
 
     start_radius_mm: float = 5.0  # the start is uniform in a disc of this radius about the goal
+    # True: the disc is centred where the encoders place the goal, as on the robot, where the
+    # operator is started near the goal without a calibration; the true start error then adds
+    # the instrument's own error (2-3 mm). False: centred on the true goal.
+    start_about_encoder_goal: bool = True
     approach_mm: float = 8.0  # length of the approach move that ends at the start
     approach_speed_mm_s: float = 15.0
     settle_s: float = 0.2  # wait after the approach before recording
@@ -137,7 +141,11 @@ class SimBackend:
             offset = np.array([b.x, b.y]) - w.judge.tip_pose().xy()  # block centre - tip
             goal = peg_xy
         # The setpoint that would put the tracked point on the goal, at rest.
-        goal_cmd = self._setpoint_for(goal - offset, roll)
+        goal_cmd = (
+            np.asarray(goal - offset, dtype=float)
+            if cfg.start_about_encoder_goal
+            else self._setpoint_for(goal - offset, roll)
+        )
         r = cfg.start_radius_mm * math.sqrt(rng.uniform())
         a, b_ang = rng.uniform(0, 2 * math.pi, 2)
         start = goal_cmd + r * np.array([math.cos(a), math.sin(a)])

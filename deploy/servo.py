@@ -71,12 +71,17 @@ class ServoConfig:
     time_limit_s: float = 4.0  # no termination by then -> outcome "timeout"
     max_frame_age_s: float = 0.25  # frames older than this (on the loop's clock) are stale
     max_consecutive_faults: int = 10  # this many hold ticks in a row -> outcome "fault"
-    speed_mm_s: float | None = None  # move speed (None: step_mm * rate_hz, one step per tick)
+    speed_mm_s: float | None = None  # move speed (None: pace * step_mm * rate_hz)
+    # Fraction of one step per tick the arm is asked to move at when speed_mm_s is None. Below 1
+    # each step is replaced by the next before it finishes, as on the dVRK, whose trajectory
+    # generator does not complete a 1 mm move in one 0.1 s tick: 0.4 gives the paper's pace of
+    # about 3 mm/s (2.17 mm in 0.70 s per pick correction) in the simulator's min-jerk moves.
+    pace: float = 0.4
     min_action_mm: float = 1e-6  # a mean action shorter than this commands nothing
     record_trace: bool = True  # keep a per-tick trace in the result
 
     def __post_init__(self) -> None:
-        for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s"):
+        for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s", "pace"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ServoConfig.{name} must be a positive number, got {v!r}")
@@ -91,7 +96,7 @@ class ServoConfig:
         """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``)."""
         rate = self.rate_hz or float(getattr(policy, "rate_hz", None) or 10.0)
         step = self.step_mm or float(getattr(policy, "lambda_mm", None) or 1.0)
-        speed = self.speed_mm_s or step * rate
+        speed = self.speed_mm_s or self.pace * step * rate
         return ServoConfig(
             **{**asdict(self), "rate_hz": rate, "step_mm": step, "speed_mm_s": speed}
         )
@@ -117,7 +122,7 @@ class CorrectionResult:
     subtask: str
     updates: int  # corrective moves commanded
     time_s: float  # loop-clock time from start to end
-    distance_mm: float  # sum of commanded step lengths
+    distance_mm: float  # path length of the commanded pose during the correction
     start: Pose  # commanded pose when the correction began (the approach point)
     end: Pose  # commanded pose when it ended
     faults: dict[str, int]  # hold ticks by kind (FAULT_KINDS)
@@ -248,6 +253,7 @@ class _Correction:
         self.last_seq: int | None = None
         self.start = robot.commanded_pose()
         self.approach = self.start.xy()
+        self._last_xy = self.approach.copy()  # commanded pose when the path was last measured
 
     def run(self) -> CorrectionResult:
         cfg = self.cfg
@@ -292,6 +298,7 @@ class _Correction:
                     self.timer.count_overrun()
         finally:
             self.robot.hold()
+        self._travel(self.robot.commanded_pose())
         elapsed = self.clock.now() - t_start
         result = CorrectionResult(
             outcome=outcome,
@@ -377,6 +384,7 @@ class _Correction:
     def _command(self, out: EnsembleOutput, now: float, seq: int) -> None:
         cfg = self.cfg
         base = self.robot.commanded_pose()
+        self._travel(base)
         action = np.asarray(out.mean_action, dtype=float).reshape(2)
         norm = float(np.linalg.norm(action))
         if norm < cfg.min_action_mm:
@@ -395,8 +403,13 @@ class _Correction:
             Pose(float(target[0]), float(target[1]), base.roll), speed=self.speed
         )
         self.updates += 1
-        self.distance += float(np.linalg.norm(applied.xy() - base.xy()))
         self._record(Tick(now, "move", seq, out.votes, _pair(action), (applied.x, applied.y)))
+
+    def _travel(self, pose: Pose) -> None:
+        """Add the commanded pose's motion since the last measurement to the path length."""
+        xy = pose.xy()
+        self.distance += float(np.linalg.norm(xy - self._last_xy))
+        self._last_xy = xy
 
     def _record(self, tick: Tick) -> None:
         if self.cfg.record_trace:
