@@ -23,12 +23,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from collect.schema import SUBTASKS
+from collect.schema import N_PEGS, SUBTASKS
 from collect.store import DemoWriter
 
 log = logging.getLogger(__name__)
 
-N_PEGS = 12
 
 FLS_PEGS_MM = np.array(
     [

@@ -18,8 +18,16 @@ import numpy as np
 LAYOUT = "ivs-demo"
 """Root attribute ``layout``: what kind of store this is."""
 
-VERSION = 1
-"""Root attribute ``version``: bumped on any change a v1 reader would misread."""
+VERSION = 2
+"""Root attribute ``version`` of the stores this code writes: bumped on any change an older
+reader would misread. v2 added ``meta/row_digest`` (a digest of each episode's meta row)."""
+
+READABLE_VERSIONS = (1, 2)
+"""Versions this code reads. A v1 store has no ``meta/row_digest``: its meta rows are
+range-checked but not digested."""
+
+N_PEGS = 12
+"""Pegs on the FLS peg-transfer kit; ``meta/peg`` is an id in ``0..N_PEGS-1``."""
 
 SUBTASKS = ("pick", "place")
 """The two subtasks of a peg transfer, in the order the ONNX ``subtask`` input numbers them."""
@@ -36,6 +44,22 @@ class StoreError(Exception):
 
 class StoreLockedError(StoreError):
     """Another writer holds the store's lock."""
+
+
+class LockFileError(StoreLockedError):
+    """The store's lock file has content no writer of ours wrote (empty, not JSON, bad pid)."""
+
+
+class EpisodeError(StoreError):
+    """One episode is unusable (meta row out of range, digest mismatch, undecodable chunk).
+
+    The rest of the store may be fine: ``index`` says which episode, ``reason`` why.
+    """
+
+    def __init__(self, index: int, reason: str) -> None:
+        super().__init__(f"episode {index}: {reason}")
+        self.index = index
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -68,7 +92,7 @@ fixes the set of keys and their row shapes for the whole store.
 
 META_FIELDS: dict[str, FieldSpec] = {
     "subtask": FieldSpec("str", (), True, "'pick' or 'place'"),
-    "peg": FieldSpec("int64", (), True, "target peg id, 0..11"),
+    "peg": FieldSpec("int64", (), True, f"target peg id, 0..{N_PEGS - 1}"),
     "peg_px": FieldSpec("float64", (2,), True, "target peg centre in the image, (u, v) px"),
     "instrument": FieldSpec("str", (), True, "instrument id or profile name"),
     "operator": FieldSpec("str", (), True, "who demonstrated: 'scripted', 'teleop:<user>', ..."),
@@ -76,10 +100,21 @@ META_FIELDS: dict[str, FieldSpec] = {
     "seed": FieldSpec("int64", (), False, "scene seed (-1 when not simulated)"),
     "start_time": FieldSpec("float64", (), False, "unix time the episode began, s"),
     "digest": FieldSpec("str", (), False, "blake2b-128 of the episode's data (computed on commit)"),
+    "row_digest": FieldSpec(
+        "str", (), False, "blake2b-128 of the episode's other meta fields (computed on commit, v2)"
+    ),
 }
 """Per-episode fields, stored as ``meta/<key>`` (one row per committed episode)."""
 
 META_DEFAULTS: dict[str, Any] = {"accepted": True, "seed": -1}
+
+COMPUTED_META = ("digest", "row_digest")
+"""Meta fields the writer computes on commit; a producer never passes them."""
+
+
+def meta_fields(version: int) -> tuple[str, ...]:
+    """The meta arrays a store of ``version`` holds (``episode_ends`` aside)."""
+    return tuple(k for k in META_FIELDS if version >= 2 or k != "row_digest")
 
 
 def _is_number(x: Any) -> bool:
@@ -93,8 +128,9 @@ def validate_attrs(attrs: Mapping[str, Any]) -> list[str]:
         problems.append(f"not an {LAYOUT} store (root attr layout={attrs.get('layout')!r})")
         return problems
     version = attrs.get("version")
-    if version != VERSION:
-        problems.append(f"unsupported {LAYOUT} version {version!r} (this code reads {VERSION})")
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
+        readable = " and ".join(str(v) for v in READABLE_VERSIONS)
+        problems.append(f"unsupported {LAYOUT} version {version!r} (this code reads {readable})")
         return problems
     fps = attrs.get("fps")
     if not _is_number(fps) or fps <= 0:
@@ -164,16 +200,17 @@ def coerce_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
 
     Raises ValueError naming the field on a missing, unknown or ill-typed entry.
     """
-    unknown = set(meta) - set(META_FIELDS) - {"digest"}
+    unknown = set(meta) - set(META_FIELDS)
     if unknown:
         raise ValueError(
             f"unknown episode meta keys {sorted(unknown)}; allowed: {list(META_FIELDS)}"
         )
-    if "digest" in meta:
-        raise ValueError("meta 'digest' is computed on commit; do not pass it")
+    for key in COMPUTED_META:
+        if key in meta:
+            raise ValueError(f"meta {key!r} is computed on commit; do not pass it")
     out: dict[str, Any] = {}
     for key, spec in META_FIELDS.items():
-        if key == "digest":
+        if key in COMPUTED_META:
             continue
         if key in meta:
             value = meta[key]
@@ -184,11 +221,52 @@ def coerce_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
         else:
             continue  # filled by the writer (start_time)
         out[key] = _coerce_value(key, spec, value)
-    if out["subtask"] not in SUBTASKS:
-        raise ValueError(
-            f"episode meta 'subtask' must be one of {SUBTASKS}, got {out['subtask']!r}"
-        )
+    problems = meta_row_problems(out)
+    if problems:
+        raise ValueError(f"episode meta {problems[0]}")
     return out
+
+
+def meta_row_problems(row: Mapping[str, Any]) -> list[str]:
+    """What is out of range in one episode's meta row: peg id, subtask name, peg pixel.
+
+    Each problem starts with the field's name; empty when the row is usable.
+    """
+    problems = []
+    subtask = row.get("subtask")
+    if subtask not in SUBTASKS:
+        problems.append(f"'subtask' must be one of {SUBTASKS}, got {subtask!r}")
+    peg = row.get("peg")
+    if not isinstance(peg, int) or isinstance(peg, bool) or not 0 <= peg < N_PEGS:
+        problems.append(f"'peg' must be a peg id 0..{N_PEGS - 1} of the kit, got {peg!r}")
+    px = row.get("peg_px")
+    try:
+        finite = np.shape(px) == (2,) and bool(np.isfinite(np.asarray(px, dtype=float)).all())
+    except (TypeError, ValueError):
+        finite = False
+    if not finite:
+        problems.append(f"'peg_px' must be two finite pixel coordinates, got {px!r}")
+    return problems
+
+
+def meta_row_digest(row: Mapping[str, Any]) -> str:
+    """blake2b-128 hex digest of one episode's meta row, ``row_digest`` itself left out.
+
+    Values are normalised through their `FieldSpec` first, so a row digests the same whether it
+    comes from the writer's buffer or back from the store.
+    """
+    plain = {}
+    for key, spec in META_FIELDS.items():
+        if key == "row_digest" or key not in row:
+            continue
+        value = row[key]
+        if spec.dtype == "str":
+            plain[key] = str(value)
+        elif spec.dtype == "bool":
+            plain[key] = bool(value)
+        else:
+            plain[key] = np.asarray(value, dtype=spec.dtype).tolist()
+    return hashlib.blake2b(canonical_json(plain).encode(), digest_size=16).hexdigest()
 
 
 def _coerce_value(key: str, spec: FieldSpec, value: Any) -> Any:

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import logging
+import math
 import os
 import shutil
 import socket
+import struct
 import time
 import uuid
 from collections import Counter
@@ -44,11 +47,15 @@ from collect.schema import (
     LAYOUT,
     META_FIELDS,
     VERSION,
+    EpisodeError,
     StoreError,
     StoreLockedError,
     canonical_json,
     coerce_meta,
     episode_digest,
+    meta_fields,
+    meta_row_digest,
+    meta_row_problems,
     validate_attrs,
 )
 
@@ -56,6 +63,7 @@ __all__ = [
     "DemoReader",
     "DemoWriter",
     "Episode",
+    "EpisodeError",
     "StoreError",
     "StoreLockedError",
     "CheckReport",
@@ -72,6 +80,15 @@ NUMERIC_CODEC = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.
 DATA_CHUNK_ROWS = 4096  # frames per chunk for non-image data arrays
 META_CHUNK_ROWS = 1024  # episodes per chunk for meta arrays
 CAMERA_KEYS = ("fps", "units", "camera")  # attrs a resuming writer must agree with
+
+ALLOWED_COMPRESSORS = (RGB_CODEC.get_config(), NUMERIC_CODEC.get_config())
+"""The only compressors a store may declare: exactly the two this module writes."""
+STRING_FILTERS = [{"id": "vlen-utf8"}]
+"""The only filter list allowed, and only on string (``|O``) arrays; other arrays have none."""
+BLOSC_HEADER_BYTES = 16
+_BLOSC_MEMCPYED = 0x02  # header flag: the block data is stored uncompressed
+_BLOSC_ZSTD = 4  # header flags >> 5: the compressor format of zstd
+_MISSING = "is missing"
 
 
 @dataclass(frozen=True)
@@ -113,9 +130,142 @@ def _open_root(path: Path, *, writable: bool) -> zarr.Group:
         raise StoreError(f"{path}: zarr format 3 store; {LAYOUT} v{VERSION} is zarr format 2")
     if not (path / ".zgroup").exists():
         raise StoreError(f"{path}: not a zarr format 2 group (no .zgroup)")
+    problems = _codec_problems(path)  # before zarr instantiates any codec
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise StoreError(f"{path}: {problems[0]}{more}")
     store = LocalStore(path, read_only=not writable)
     mode = "r+" if writable else "r"
     return zarr.open_group(store, mode=mode, zarr_format=2, use_consolidated=False)
+
+
+def _codec_problems(path: Path) -> list[str]:
+    """Arrays whose ``.zarray`` declares a codec outside the allow-list (see docs/FORMAT.md).
+
+    Read as plain JSON so that zarr never instantiates a codec we do not trust (a pickle filter
+    runs code when it decodes).
+    """
+    problems = []
+    for spec_file in sorted(path.rglob(".zarray")):
+        name = spec_file.parent.relative_to(path).as_posix()
+        try:
+            spec = json.loads(spec_file.read_bytes())
+        except (OSError, ValueError) as e:
+            problems.append(f"{name}/.zarray is not readable JSON ({e})")
+            continue
+        if not isinstance(spec, dict):
+            problems.append(f"{name}/.zarray is not a JSON object")
+            continue
+        problems += _array_codec_problems(name, spec)
+    return problems
+
+
+def _array_codec_problems(name: str, spec: dict[str, Any]) -> list[str]:
+    allowed = (
+        "a demo store uses only Blosc zstd as written by collect.store, and vlen-utf8 for strings"
+    )
+    problems = []
+    filters = spec.get("filters") or []
+    strings = spec.get("dtype") == "|O"
+    if filters != (STRING_FILTERS if strings else []):
+        listed = filters if isinstance(filters, list) else [filters]
+        ids = [f.get("id") if isinstance(f, dict) else f for f in listed]
+        bad = [i for i in ids if not (strings and i == "vlen-utf8")] or ids
+        what = f"codec {bad[0]!r} (filter)" if bad else "no vlen-utf8 filter on a string array"
+        problems.append(f"{name}: {what} is not allowed; {allowed}")
+    comp = spec.get("compressor")
+    if comp not in ALLOWED_COMPRESSORS:
+        if isinstance(comp, dict):
+            detail = ", ".join(f"{k}={v!r}" for k, v in comp.items() if k != "id")
+            what = f"codec {comp.get('id')!r} ({detail})" if detail else f"codec {comp.get('id')!r}"
+        else:
+            what = f"compressor {comp!r}"
+        problems.append(f"{name}: {what} is not allowed; {allowed}")
+    return problems
+
+
+def _chunk_keys(arr: zarr.Array, start: int, stop: int) -> Iterator[tuple[int, str]]:
+    """(chunk row index, chunk file name) of every chunk holding rows [start, stop) of ``arr``."""
+    if stop <= start:
+        return
+    sep = arr.metadata.dimension_separator
+    c0 = arr.chunks[0]
+    rest = [range(-(-s // c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)]
+    for i in range(start // c0, (stop - 1) // c0 + 1):
+        for r in product(*rest):
+            yield i, sep.join(str(j) for j in (i, *r))
+
+
+def _blosc_problem(file: Path, expected_nbytes: int | None) -> str | None:
+    """What is wrong with a Blosc chunk file, judged from its header alone; None if sound.
+
+    The header states the chunk's compressed size (which must be the file's size), its decoded
+    size (which must fill one chunk of the array) and, unless stored uncompressed, the offsets of
+    its blocks (which must lie inside the file). Blosc trusts all of these when it decodes, so a
+    short or overwritten file is refused here instead of read past its end.
+    """
+    try:
+        with open(file, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(BLOSC_HEADER_BYTES)
+            if size < BLOSC_HEADER_BYTES:
+                return f"is {size} bytes, shorter than a Blosc header ({BLOSC_HEADER_BYTES} bytes)"
+            flags = head[2]
+            nbytes, blocksize, cbytes = struct.unpack("<III", head[4:16])
+            if cbytes != size:
+                return (
+                    f"is {size} bytes but its Blosc header says {cbytes} (truncated or overwritten)"
+                )
+            if expected_nbytes is not None and nbytes != expected_nbytes:
+                return (
+                    f"decodes to {nbytes} bytes by its Blosc header, but a chunk of this array"
+                    f" holds {expected_nbytes}"
+                )
+            if flags & _BLOSC_MEMCPYED:
+                ok = cbytes == nbytes + BLOSC_HEADER_BYTES
+                return None if ok else "has an inconsistent Blosc header (stored size)"
+            if flags >> 5 != _BLOSC_ZSTD or blocksize == 0 or blocksize > max(nbytes, 1):
+                return "has an inconsistent Blosc header (codec or block size)"
+            nblocks = -(-nbytes // blocksize)
+            first = BLOSC_HEADER_BYTES + 4 * nblocks
+            if first > cbytes:
+                return "has an inconsistent Blosc header (more blocks than bytes)"
+            starts = struct.unpack(f"<{nblocks}i", f.read(4 * nblocks))
+    except FileNotFoundError:
+        return _MISSING
+    except OSError as e:
+        return f"cannot be read ({e.strerror})"
+    if any(not first <= b < cbytes for b in starts):
+        return "has an inconsistent Blosc header (a block starts outside the file)"
+    return None
+
+
+def _read_rows(
+    path: Path, name: str, arr: zarr.Array, start: int, stop: int, *, missing_ok: bool = False
+) -> np.ndarray:
+    """Rows [start, stop) of ``arr`` (at ``path/name``), each chunk's header checked first.
+
+    Raises StoreError naming the chunk file when one is unsound (or missing, unless
+    ``missing_ok``: zarr then reads the fill value).
+    """
+    _check_chunk_files(path, name, arr, start, stop, missing_ok=missing_ok)
+    try:
+        return np.asarray(arr[start:stop])
+    except Exception as e:  # the header was sound but the compressed stream is not
+        raise StoreError(f"{name} rows {start}..{stop - 1}: {type(e).__name__}: {e}") from e
+
+
+def _check_chunk_files(
+    path: Path, name: str, arr: zarr.Array, start: int, stop: int, *, missing_ok: bool = False
+) -> None:
+    strings = arr.dtype.kind in "OT"
+    expected = None if strings else math.prod(arr.chunks) * arr.dtype.itemsize
+    folder = path / name
+    for _, key in _chunk_keys(arr, start, stop):
+        problem = _blosc_problem(folder / key, expected)
+        if problem is None or (missing_ok and problem == _MISSING):
+            continue
+        raise StoreError(f"chunk file {name}/{key} {problem}")
 
 
 @dataclass
@@ -171,7 +321,14 @@ def _inspect(root: zarr.Group, path: Path, *, check_chunks: bool = True) -> _Ins
             f"meta/episode_ends must be int64 1-D, is {ends_arr.dtype} {ends_arr.shape}"
         )
         return insp
-    ends = np.asarray(ends_arr[:], dtype=np.int64)
+    try:
+        ends = _read_rows(
+            path, "meta/episode_ends", ends_arr, 0, ends_arr.shape[0], missing_ok=True
+        )
+    except StoreError as e:
+        insp.errors.append(f"meta/episode_ends cannot be decoded: {e}")
+        return insp
+    ends = ends.astype(np.int64)
     if len(ends) and ends[-1] == ENDS_FILL:
         insp.warnings.append("torn commit: the last meta/episode_ends entry was never written")
         insp.torn = True
@@ -203,7 +360,8 @@ def _inspect(root: zarr.Group, path: Path, *, check_chunks: bool = True) -> _Ins
 
 def _check_meta(insp: _Inspection, path: Path, check_chunks: bool) -> None:
     n = insp.num_episodes
-    for key, spec in META_FIELDS.items():
+    for key in meta_fields(insp.attrs["version"]):
+        spec = META_FIELDS[key]
         arr = insp.meta.get(key)
         if arr is None:
             insp.errors.append(f"missing meta/{key} ({spec.doc})")
@@ -268,23 +426,19 @@ def _check_data(insp: _Inspection, path: Path, check_chunks: bool) -> None:
 
 def _missing_chunks(path: Path, name: str, arr: zarr.Array, rows: int) -> list[str]:
     """Chunk files that must exist for the first ``rows`` rows of ``arr`` but do not."""
-    if rows == 0:
-        return []
     sep = arr.metadata.dimension_separator
-    c0 = arr.chunks[0]
-    grid = [range(-(-s // c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)]
     folder = path / name
     present = set(os.listdir(folder)) if folder.is_dir() else set()
-    missing = []
-    for i in range(-(-rows // c0)):
-        for rest in product(*grid):
-            key = sep.join(str(j) for j in (i, *rest))
-            if not (key in present if sep == "." else (folder / key).exists()):
-                missing.append(i)
-                break
+    missing = sorted(
+        {
+            i
+            for i, key in _chunk_keys(arr, 0, rows)
+            if not (key in present if sep == "." else (folder / key).exists())
+        }
+    )
     if not missing:
         return []
-    first = missing[0] * c0
+    first = missing[0] * arr.chunks[0]
     return [
         f"truncated array: {name} is missing {len(missing)} chunk file(s) of committed rows"
         f" (first at row {first})"
@@ -315,12 +469,24 @@ def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckRepo
         report.warnings.append(
             f"open for writing by pid {holder.get('pid')} on {holder.get('host')}"
         )
-    if report.errors or not deep:
+    if report.errors:
         return report
-    reader = DemoReader(path, _inspection=insp)
+    try:
+        reader = DemoReader(path, _inspection=insp)
+    except StoreError as e:
+        report.errors.append(str(e))
+        return report
+    if reader.version < 2:
+        report.warnings.append(f"meta rows not digested (format v{reader.version})")
+    bad = reader.bad_meta_rows()
+    report.errors += [str(EpisodeError(i, reason)) for i, reason in bad.items()]
+    if not deep:
+        return report
     for i in range(len(reader)):
+        if i in bad:
+            continue
         try:
-            ep = reader.episode(i)
+            ep = reader.episode(i)  # checks the data digest
         except StoreError as e:
             report.errors.append(str(e))
             continue
@@ -329,9 +495,8 @@ def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckRepo
 
 
 def _episode_problems(i: int, ep: Episode) -> list[str]:
+    """What the digests cannot catch: a digest-true episode that makes no physical sense."""
     problems = []
-    if episode_digest(ep.data) != ep.meta.get("digest"):
-        problems.append(f"episode {i}: data does not match its digest (altered or corrupt)")
     t = ep.data.get("t")
     if t is not None and len(t) > 1 and not (np.diff(t) >= 0).all():
         problems.append(f"episode {i}: timestamps go backwards")
@@ -357,9 +522,9 @@ def _fingerprint(attrs: Mapping[str, Any], ends: np.ndarray, meta: Mapping[str, 
     return h.hexdigest()
 
 
-def _column(arr: zarr.Array, n: int) -> list[Any]:
-    """The first ``n`` rows of a meta array as plain Python values."""
-    return np.asarray(arr[:n]).tolist() if n else []
+def _column(path: Path, key: str, arr: zarr.Array, n: int) -> list[Any]:
+    """The first ``n`` rows of the meta array ``meta/<key>`` as plain Python values."""
+    return _read_rows(path, f"meta/{key}", arr, 0, n).tolist() if n else []
 
 
 def _counts(meta: Mapping[str, list[Any]], accepted_only: bool) -> dict[tuple[str, int], int]:
@@ -375,12 +540,25 @@ class DemoReader:
     """Read-only view of the committed episodes of a store. Validates the layout on open.
 
     Raises `StoreError` naming the problem when the store is damaged (truncated array, missing
-    ``episode_ends``, wrong version, inconsistent lengths, non-monotonic ends). A torn tail from
-    an interrupted writer is not damage: it is ignored, with a warning in the log.
+    ``episode_ends``, wrong version, inconsistent lengths, non-monotonic ends, a codec outside
+    the allow-list, an undecodable meta chunk). A torn tail from an interrupted writer is not
+    damage: it is ignored, with a warning in the log.
+
+    A damaged episode leaves the others readable: `episode` raises `EpisodeError` (its index and
+    reason) when the episode's meta row is out of range, when (``verify_digests``, the default)
+    its meta row or data do not match their digests, or when one of its chunks is unsound. Every
+    chunk's Blosc header is checked against its file before it is decoded.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, _inspection: _Inspection | None = None):
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        verify_digests: bool = True,
+        _inspection: _Inspection | None = None,
+    ):
         self.path = Path(path)
+        self.verify_digests = verify_digests
         if _inspection is None:
             try:
                 root = _open_root(self.path, writable=False)
@@ -400,9 +578,25 @@ class DemoReader:
                 log.debug("%s: %s", self.path, w)
         self._insp = insp
         self.attrs: dict[str, Any] = insp.attrs
+        self.version: int = int(insp.attrs["version"])
         self.episode_ends: np.ndarray = insp.ends.copy()
         n = insp.num_episodes
-        self._meta = {k: _column(a, n) for k, a in insp.meta.items()}
+        try:
+            self._meta = {k: _column(self.path, k, a, n) for k, a in insp.meta.items()}
+        except StoreError as e:
+            raise StoreError(f"{self.path}: meta rows cannot be decoded: {e}") from e
+        self._bad = {i: r for i in range(n) if (r := self._meta_row_problem(i))}
+
+    def _meta_row_problem(self, i: int) -> str | None:
+        row = {k: v[i] for k, v in self._meta.items()}
+        problems = [f"bad meta row: {p}" for p in meta_row_problems(row)]
+        if self.verify_digests and self.version >= 2 and meta_row_digest(row) != row["row_digest"]:
+            problems.append("meta row does not match its row_digest (altered or corrupt)")
+        return "; ".join(problems) or None
+
+    def bad_meta_rows(self) -> dict[int, str]:
+        """Episodes whose meta row is out of range or fails its digest: index -> reason."""
+        return dict(self._bad)
 
     def __len__(self) -> int:
         return len(self.episode_ends)
@@ -447,25 +641,36 @@ class DemoReader:
         return row
 
     def episode(self, i: int, keys: tuple[str, ...] | list[str] | None = None) -> Episode:
-        """Episode ``i``; ``keys`` limits which data arrays are read (e.g. skip ``rgb``)."""
+        """Episode ``i``; ``keys`` limits which data arrays are read (e.g. skip ``rgb``).
+
+        Raises `EpisodeError` when the episode is unusable (see the class docstring). The data
+        digest covers all keys, so it is checked only when all of them are read.
+        """
         s = self.episode_slice(i)
         meta = self.episode_meta(i)
+        i = meta["index"]
+        if i in self._bad:
+            raise EpisodeError(i, self._bad[i])
         data = {}
         for key in self.data_keys if keys is None else keys:
             if key not in self._insp.data:
                 raise KeyError(f"no data/{key} in {self.path} (have {list(self.data_keys)})")
             try:
-                data[key] = np.asarray(self._insp.data[key][s])
-            except Exception as e:
-                raise StoreError(
-                    f"{self.path}: data/{key} frames {s.start}..{s.stop - 1} of episode"
-                    f" {meta['index']} cannot be decoded ({type(e).__name__}: {e})"
+                data[key] = _read_rows(
+                    self.path, f"data/{key}", self._insp.data[key], s.start, s.stop
+                )
+            except StoreError as e:
+                raise EpisodeError(
+                    i, f"data/{key} frames {s.start}..{s.stop - 1} cannot be decoded: {e}"
                 ) from e
+        whole = set(data) == set(self.data_keys)
+        if self.verify_digests and whole and episode_digest(data) != meta.get("digest"):
+            raise EpisodeError(i, "data does not match its digest (altered or corrupt)")
         return Episode(meta, data)
 
     def column(self, key: str) -> np.ndarray:
         """A whole data array over all committed frames (avoid for ``rgb``: it is large)."""
-        return np.asarray(self._insp.data[key][: self.num_frames])
+        return _read_rows(self.path, f"data/{key}", self._insp.data[key], 0, self.num_frames)
 
     def counts(self, accepted_only: bool = True) -> dict[tuple[str, int], int]:
         """Number of episodes per (subtask, peg)."""
@@ -587,9 +792,16 @@ class DemoWriter:
         self.attrs: dict[str, Any] = insp.attrs
         self._ends: list[int] = insp.ends.tolist()
         n, total = insp.num_episodes, insp.num_frames
-        if set(insp.meta) != set(META_FIELDS):
-            extra = sorted(set(insp.meta) - set(META_FIELDS))
+        if set(insp.meta) != set(meta_fields(insp.attrs["version"])):
+            extra = sorted(set(insp.meta) - set(meta_fields(insp.attrs["version"])))
             raise StoreError(f"{path}: unknown meta arrays {extra}; written by a newer tool?")
+        if insp.attrs["version"] < VERSION:
+            log.warning(
+                "%s is format v%d: appending v%d rows (meta rows not digested); record into a"
+                " new store for v%d", path, insp.attrs["version"], insp.attrs["version"], VERSION,
+            )  # fmt: skip
+        for key, arr in insp.data.items() if total else ():  # the next commit rewrites
+            _check_chunk_files(path, f"data/{key}", arr, total - 1, total)  # the last chunk
         self._meta_arrays = {
             k: a.with_config({"write_empty_chunks": True}) for k, a in insp.meta.items()
         }
@@ -601,7 +813,9 @@ class DemoWriter:
             for key in list(self._data):
                 del self._root["data"][key]
             self._data = {}
-        self._meta: dict[str, list[Any]] = {k: _column(a, n) for k, a in self._meta_arrays.items()}
+        self._meta: dict[str, list[Any]] = {
+            k: _column(path, k, a, n) for k, a in self._meta_arrays.items()
+        }
         self._episode_meta: dict[str, Any] | None = None
         self._frames: list[dict[str, np.ndarray]] = []
         log.info("opened %s for writing: %d episodes, %d frames", path, n, total)
@@ -799,6 +1013,8 @@ class DemoWriter:
         t0 = time.perf_counter()
         stacked = {k: np.stack([f[k] for f in self._frames]) for k in self._frames[0]}
         row = {**self._episode_meta, "digest": episode_digest(stacked)}
+        if "row_digest" in self._meta_arrays:
+            row["row_digest"] = meta_row_digest(row)
         total, count, n = self.num_frames, len(self._frames), self.num_episodes
         touched: list[tuple[zarr.Array, int, int]] = []
         for key in sorted(stacked):
@@ -851,14 +1067,7 @@ class DemoWriter:
         dirs = set()
         for arr, start, stop in touched:
             folder = self.path / arr.path
-            sep = arr.metadata.dimension_separator
-            c0 = arr.chunks[0]
-            rest = [range(-(-s // c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)]
-            names = [".zarray"] + [
-                sep.join(str(j) for j in (i, *r))
-                for i in range(start // c0, (stop - 1) // c0 + 1)
-                for r in product(*rest)
-            ]
+            names = [".zarray"] + [key for _, key in _chunk_keys(arr, start, stop)]
             for name in names:
                 _fsync_path(folder / name)
             dirs.add(folder)

@@ -62,7 +62,7 @@ def store(tmp_path: Path, template: Path) -> Path:
 def test_round_trip(store: Path) -> None:
     r = DemoReader(store)
     assert len(r) == 5
-    assert r.attrs["layout"] == "ivs-demo" and r.attrs["version"] == 1
+    assert r.attrs["layout"] == "ivs-demo" and r.attrs["version"] == 2
     assert r.attrs["fps"] == 5.0 and r.attrs["units"]["length"] == "mm"
     assert r.attrs["producer"]["tool"] == "ivs-collect"
     assert set(r.data_keys) == {"rgb", "encoder_xy", "roll", "jaw_open", "t", "sim_true_tip_xy"}
@@ -278,7 +278,7 @@ def damage_missing_ends(path: Path) -> None:
 
 def damage_version(path: Path) -> None:
     attrs = json.loads((path / ".zattrs").read_text())
-    (path / ".zattrs").write_text(json.dumps({**attrs, "version": 2}))
+    (path / ".zattrs").write_text(json.dumps({**attrs, "version": 99}))
 
 
 def damage_layout(path: Path) -> None:
@@ -305,7 +305,7 @@ def damage_not_zarr(path: Path) -> None:
         (damage_truncate, "truncated array: data/encoder_xy has"),
         (damage_missing_chunk, "truncated array: data/rgb is missing 1 chunk"),
         (damage_missing_ends, "missing meta/episode_ends"),
-        (damage_version, "unsupported ivs-demo version 2"),
+        (damage_version, "unsupported ivs-demo version 99"),
         (damage_layout, "not an ivs-demo store"),
         (damage_non_monotonic, "non-monotonic meta/episode_ends at episode 2"),
         (damage_meta_short, "inconsistent lengths: meta/peg has 3 rows"),

@@ -15,7 +15,7 @@ from collect.synthetic import store_attrs, synthetic_episode
 def minimal_reader(path: Path) -> list[dict]:
     """An independent reader written from FORMAT.md: zarr.open_group and slicing only."""
     root = zarr.open_group(str(path), mode="r")
-    assert root.attrs["layout"] == "ivs-demo" and root.attrs["version"] == 1
+    assert root.attrs["layout"] == "ivs-demo" and root.attrs["version"] == 2
     ends = root["meta/episode_ends"][:]
     meta_keys = [k for k in root["meta"].array_keys() if k != "episode_ends"]
     meta = {k: root["meta"][k][: len(ends)] for k in meta_keys}
