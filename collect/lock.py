@@ -9,6 +9,11 @@ file's content (pid, host, process start time, command line) is for the error me
 second line of defence where ``flock`` is not enforced: a holder on this host whose process is
 still running (same pid *and* same start time) is never taken over, and neither is one on another
 host, which we cannot check (pass ``break_lock=True`` once you know it is dead).
+
+A lock file whose content no writer of ours wrote (empty, not JSON, a pid that is not a process
+id, a missing pid or host) is refused with `LockFileError` naming the file; remove it if no
+recorder is running, or pass ``break_lock=True``. An empty file is first given a moment: a
+writer that has just created it has not yet written its content.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from collect.schema import StoreLockedError
+from collect.schema import LockFileError, StoreLockedError
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +68,7 @@ def pid_alive(pid: int) -> bool:
 
 
 def _holder_alive(holder: dict[str, Any]) -> bool:
-    pid = int(holder.get("pid", -1))
+    pid = int(holder["pid"])  # checked by _parse
     if not pid_alive(pid):
         return False
     started = holder.get("proc_start")
@@ -74,7 +79,10 @@ def _holder_alive(holder: dict[str, Any]) -> bool:
 def describe(holder: dict[str, Any]) -> str:
     """'pid 123 on host since 2024-..' for messages."""
     when = holder.get("since")
-    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(when)) if when else "?"
+    try:
+        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(when)) if when else "?"
+    except (TypeError, ValueError, OverflowError, OSError):
+        since = "?"
     return f"pid {holder.get('pid', '?')} on {holder.get('host', '?')} since {since}"
 
 
@@ -100,11 +108,20 @@ class WriterLock:
         deadline = time.monotonic() + patience_s
         for _ in range(1000):
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+                created = True
+            except FileExistsError:
+                try:
+                    fd = os.open(self.path, os.O_RDWR | os.O_CLOEXEC)
+                except FileNotFoundError:  # released between the two opens
+                    continue
+                created = False
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as e:
-                holder = _read(fd)
+                holder, problem = _read(fd)
+                holder = {} if problem else holder
                 os.close(fd)
                 if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     raise
@@ -120,14 +137,30 @@ class WriterLock:
             if not same:
                 os.close(fd)
                 continue
-            previous = _read(fd)
-            if previous:
+            previous, problem = _read(fd)
+            if problem and not created:
+                if problem == "empty" and time.monotonic() < deadline:
+                    os.close(fd)  # perhaps a writer between creating and writing it: wait
+                    time.sleep(0.02)
+                    continue
+                self._check_malformed(fd, problem)
+            elif previous:
                 self._check_stale(fd, previous)
             self._write(fd)
             self._fd = fd
             log.debug("acquired %s", self.path)
             return
         raise StoreLockedError(f"could not acquire {self.path}: it keeps changing under us")
+
+    def _check_malformed(self, fd: int, problem: str) -> None:
+        """Called holding the flock on a lock file whose content is not a holder's record."""
+        if not self.break_lock:
+            os.close(fd)
+            raise LockFileError(
+                f"lock file {self.path} of demo store {self.store} is malformed ({problem});"
+                " remove it if no recorder is running, or pass break_lock=True"
+            )
+        log.warning("taking over malformed lock %s (%s): break_lock=True", self.path, problem)
 
     def _check_stale(self, fd: int, previous: dict[str, Any]) -> None:
         """Called holding the flock on a lock file that still names a previous holder."""
@@ -189,7 +222,8 @@ class WriterLock:
 def read_holder(store_path: Path) -> dict[str, Any] | None:
     """Who holds (or last held) the store's lock, and whether they still hold it.
 
-    Returns None when there is no lock file, else the file's content plus ``held: bool``.
+    Returns None when there is no lock file, else the file's content plus ``held: bool``, and
+    ``problem: str`` when the content is malformed (then no other key is trusted).
     """
     path = lock_path(store_path)
     try:
@@ -197,21 +231,43 @@ def read_holder(store_path: Path) -> dict[str, Any] | None:
     except FileNotFoundError:
         return None
     try:
-        holder = _read(fd)
+        holder, problem = _read(fd)
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
             held = False
         except OSError:
             held = True
-        return {**holder, "held": held}
+        return {"held": held, "problem": problem} if problem else {**holder, "held": held}
     finally:
         os.close(fd)
 
 
-def _read(fd: int) -> dict[str, Any]:
+def _read(fd: int) -> tuple[dict[str, Any], str | None]:
+    """The lock file's record and None, or ({}, what is wrong with it)."""
     try:
-        text = os.pread(fd, 65536, 0).decode(errors="replace")
-        data = json.loads(text) if text.strip() else {}
-        return data if isinstance(data, dict) else {}
-    except (OSError, ValueError):
-        return {}
+        raw = os.pread(fd, 65536, 0)
+    except OSError as e:
+        return {}, f"unreadable: {e.strerror}"
+    return _parse(raw)
+
+
+def _parse(raw: bytes) -> tuple[dict[str, Any], str | None]:
+    if not raw.strip():
+        return {}, "empty"
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        return {}, "not UTF-8 text"
+    except ValueError as e:
+        return {}, f"not JSON: {e}"
+    if not isinstance(data, dict):
+        return {}, f"not a JSON object but {type(data).__name__}"
+    for key in ("pid", "host"):
+        if key not in data:
+            return {}, f"no {key!r}"
+    pid, host = data["pid"], data["host"]
+    if not isinstance(pid, int) or isinstance(pid, bool) or not 0 < pid < 2**31:
+        return {}, f"pid is {json.dumps(pid)}, not a process id"
+    if not isinstance(host, str) or not host:
+        return {}, f"host is {json.dumps(host)}, not a host name"
+    return data, None

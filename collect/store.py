@@ -39,7 +39,7 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
-from collect.lock import WriterLock, read_holder
+from collect.lock import WriterLock, lock_path, read_holder
 from collect.schema import (
     DATA_FIELDS,
     DEFAULT_UNITS,
@@ -465,7 +465,12 @@ def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckRepo
     report.warnings += insp.warnings
     report.num_episodes, report.num_frames = insp.num_episodes, insp.num_frames
     holder = read_holder(path)
-    if holder and holder["held"]:
+    if holder and holder.get("problem"):
+        report.warnings.append(
+            f"lock file {lock_path(path)} is malformed ({holder['problem']}); remove it if no"
+            " recorder is running"
+        )
+    elif holder and holder["held"]:
         report.warnings.append(
             f"open for writing by pid {holder.get('pid')} on {holder.get('host')}"
         )

@@ -62,6 +62,11 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--no-progress", action="store_true", help="no progress bars")
     f.add_argument("--fresh", action="store_true", help="fail instead of resuming a run in --out")
     f.add_argument("--stop-after", type=int, default=None, help="end after N epochs (resumable)")
+    f.add_argument(
+        "--skip-bad-episodes",
+        action="store_true",
+        help="leave out episodes the store's reader refuses (default: stop, naming the episode)",
+    )
 
     e = sub.add_parser("export", help="export a run to one ONNX file (with parity checks)")
     e.add_argument("--run", required=True, help="run directory written by `ivs-train fit`")
@@ -111,6 +116,7 @@ def build_fit_config(a: argparse.Namespace) -> FitConfig:
         seed=a.seed,
         progress=not a.no_progress,
         resume=not a.fresh,
+        skip_bad_episodes=a.skip_bad_episodes,
         **pick(
             epochs=a.epochs,
             batch_size=a.batch_size,

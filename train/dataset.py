@@ -7,6 +7,10 @@ uses on live frames, and labelled with :mod:`train.labels` from the encoder posi
 Splits are by trajectory, never by frame: a validation set of trajectories (stratified by
 subtask) that no member sees, and for each ensemble member its own random draw of the remaining
 training trajectories (the paper: each member trains on 150 of 180 trajectories per subtask).
+
+An episode the reader refuses (its meta row out of range, a digest that does not match, a chunk
+that cannot be decoded) is never trained on: `load_demos` stops naming it, or with ``skip_bad``
+leaves it out and records its index and reason in ``DemoData.bad_episodes``.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from collect.schema import EpisodeError
 from deploy.preprocess import PreprocessConfig, preprocess
 from train.labels import LAMBDA_MM, NU_MM, extract
 from train.model import SUBTASKS
@@ -67,6 +72,7 @@ class DemoData:
     episode: np.ndarray  # int64 (N,) position of the frame's episode in ``episodes``
     episodes: list[dict[str, Any]] = field(default_factory=list)  # store index, subtask, peg, n
     fingerprint: str = ""  # the store's fingerprint of its committed content
+    bad_episodes: list[dict[str, Any]] = field(default_factory=list)  # skipped: index, reason
 
     def __len__(self) -> int:
         return int(self.crops.shape[0])
@@ -83,15 +89,32 @@ def load_demos(
     nu: float = NU_MM,
     only_accepted: bool = True,
     progress: bool = True,
+    skip_bad: bool = False,
 ) -> DemoData:
-    """Read, preprocess and label every (accepted) episode of a demo store."""
+    """Read, preprocess and label every (accepted) episode of a demo store.
+
+    An episode the reader refuses raises `EpisodeError` naming it, or with ``skip_bad`` is left
+    out (logged, and listed in ``DemoData.bad_episodes``).
+    """
     reader = open_store(source) if isinstance(source, (str, Path)) else source
     s = pre.crop_size
     crops, action, term, moving, subtask, episode = [], [], [], [], [], []
     episodes: list[dict[str, Any]] = []
+    bad: list[dict[str, Any]] = []
     skipped = 0
     for i in tqdm(range(len(reader)), desc="load demos", unit="ep", disable=not progress):
-        ep = reader.episode(i)
+        try:
+            ep = reader.episode(i)
+        except EpisodeError as e:
+            if not skip_bad:
+                raise EpisodeError(
+                    e.index,
+                    f"{e.reason}; not training on it (check the store with `ivs-collect verify`,"
+                    " or leave bad episodes out with --skip-bad-episodes)",
+                ) from e
+            log.warning("leaving out episode %d: %s", e.index, e.reason)
+            bad.append({"store_index": e.index, "reason": e.reason})
+            continue
         meta, data = ep.meta, ep.data
         if only_accepted and not bool(meta.get("accepted", True)):
             skipped += 1
@@ -130,11 +153,13 @@ def load_demos(
         episode=np.concatenate(episode),
         episodes=episodes,
         fingerprint=str(reader.fingerprint()),
+        bad_episodes=bad,
     )
     log.info(
-        "loaded %d episodes (%d skipped), %d frames, %.0f%% terminal",
+        "loaded %d episodes (%d skipped, %d bad left out), %d frames, %.0f%% terminal",
         len(episodes),
         skipped,
+        len(bad),
         len(data),
         100 * float(data.term.mean()),
     )

@@ -11,7 +11,8 @@ seeded with ``(seed, e)``, so a run resumed from its checkpoint continues exactl
 never stopped. The run directory holds::
 
     config.json               the FitConfig
-    split.json                validation and per-member training episodes (store indices)
+    split.json                validation and per-member training episodes (store indices), and
+                              the bad episodes left out (``skip_bad_episodes``)
     checkpoint.safetensors    weights, optimizer state, epoch, history (atomic; resumable)
     val_sample.safetensors    a few validation crops, for the export parity check
     metrics.json              per-epoch training and validation metrics, and the final ones
@@ -51,7 +52,16 @@ VAL_SAMPLE = "val_sample.safetensors"
 RUN_FORMAT = "ivs-run"
 RUN_VERSION = 1
 # Fields that do not change what is learned: a run may be resumed with other values.
-_RUNTIME_FIELDS = {"data", "out", "threads", "progress", "resume", "stop_after"}
+# skip_bad_episodes too: what it changes is the set of episodes, checked against split.json.
+_RUNTIME_FIELDS = {
+    "data",
+    "out",
+    "threads",
+    "progress",
+    "resume",
+    "stop_after",
+    "skip_bad_episodes",
+}
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,7 @@ class FitConfig:
     omega: float = 0.7  # member termination threshold (metrics, exported default)
     kappa: int = 3  # members that must agree to terminate (metrics, exported default)
     only_accepted: bool = True  # skip episodes the operator rejected
+    skip_bad_episodes: bool = False  # leave out episodes the store's reader refuses, else stop
     max_steps_per_epoch: int | None = None  # cap on steps per epoch (tests, smoke runs)
     threads: int = 2  # torch intra-op threads
     progress: bool = True  # tqdm progress bars
@@ -260,8 +271,9 @@ def fit(cfg: FitConfig) -> FitResult:
             raise ValueError(f"{run} holds a run with a different config (fields {diff})")
 
     data = load_demos(
-        cfg.data, cfg.preprocess, cfg.lambda_mm, cfg.nu_mm, cfg.only_accepted, cfg.progress
-    )
+        cfg.data, cfg.preprocess, cfg.lambda_mm, cfg.nu_mm, cfg.only_accepted, cfg.progress,
+        skip_bad=cfg.skip_bad_episodes,
+    )  # fmt: skip
     if prior is not None and prior["data_fingerprint"] != data.fingerprint:
         raise ValueError(f"{run}: the demo store changed since this run began (fingerprint)")
     split = split_episodes(data, cfg.members, cfg.val_fraction, cfg.member_fraction, cfg.seed)
@@ -271,6 +283,16 @@ def fit(cfg: FitConfig) -> FitResult:
         "val": [data.episodes[i]["store_index"] for i in split.val],
         "members": [[data.episodes[i]["store_index"] for i in m] for m in split.members],
     }
+    if data.bad_episodes:
+        store_ids["bad_episodes"] = data.bad_episodes
+    if prior is not None and (run / "split.json").exists():
+        before = json.loads((run / "split.json").read_text())
+        if {k: before.get(k) for k in ("val", "members")} != {
+            k: store_ids[k] for k in ("val", "members")
+        }:
+            raise ValueError(
+                f"{run}: the usable episodes changed since this run began (split.json)"
+            )
     log.info(
         "split: %d val episodes (%d frames); members train on %s frames",
         len(split.val),
