@@ -15,13 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from conftest import SMALL_STORE_HW
 
 from collect.lock import lock_path
 from collect.schema import StoreError, StoreLockedError
 from collect.store import DemoReader, DemoWriter, check_store
 from collect.synthetic import store_attrs, synthetic_episode
 
-H, W = 12, 16
+H, W = SMALL_STORE_HW
 
 
 def write_episodes(path: Path, indices: range, **open_kw) -> None:
@@ -44,19 +45,10 @@ def assert_episode_is(ep, i: int) -> None:
         assert ep.meta[key] == pytest.approx(value), key
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("template") / "demos"
-    write_episodes(path, range(5))
-    return path
-
-
 @pytest.fixture
-def store(tmp_path: Path, template: Path) -> Path:
-    """A fresh copy of a five-episode store."""
-    path = tmp_path / "demos"
-    shutil.copytree(template, path)
-    return path
+def store(small_store: Path) -> Path:
+    """A fresh copy of a five-episode store (episodes 0..4 of ``synthetic_episode``)."""
+    return small_store
 
 
 def test_round_trip(store: Path) -> None:
