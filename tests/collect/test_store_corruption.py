@@ -21,6 +21,7 @@ from conftest import SMALL_STORE_HW
 from store_damage import DAMAGES, LOCK_CONTENTS, write_lock
 
 from collect.cli import main as collect_main
+from collect.cli import store_summary
 from collect.lock import lock_path
 from collect.schema import VERSION, EpisodeError, LockFileError, StoreError
 from collect.store import DemoReader, DemoWriter, check_store
@@ -214,6 +215,7 @@ def test_meta_row_out_of_range(store: Path, key, value, reason) -> None:
     _set(store, key, 1, value)
     quick = check_store(store, deep=False)
     assert any(e.startswith("episode 1: bad meta row: ") and reason in e for e in quick.errors)
+    assert reason in store_summary(store)["bad_meta_rows"]["1"]  # info shows it too
     r = DemoReader(store, verify_digests=False)  # range checks do not depend on digests
     with pytest.raises(EpisodeError, match="bad meta row") as e:
         r.episode(1)
