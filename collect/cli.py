@@ -59,7 +59,7 @@ def store_summary(path: str | Path) -> dict[str, Any]:
         "producer": r.attrs.get("producer"),
         "fingerprint": r.fingerprint(),
         "writer": holder if holder and holder.get("held") else None,
-        "bad_meta_rows": {str(i): why for i, why in r.bad_meta_rows().items()},
+        "problems": check_store(path, deep=False).errors,  # chunk headers, meta rows
     }
 
 
@@ -89,8 +89,8 @@ def format_summary(s: dict[str, Any]) -> str:
             f" {comp.get('id', '')} {comp.get('cname', '')} L{comp.get('clevel', '')}"
         )
     lines.append(f"fingerprint {s['fingerprint']}")
-    for i, why in s["bad_meta_rows"].items():
-        lines.append(f"episode {i}: {why} (see ivs-collect verify)")
+    for problem in s["problems"]:
+        lines.append(f"problem: {problem} (see ivs-collect verify)")
     if s["writer"]:
         lines.append(
             f"open for writing by pid {s['writer'].get('pid')} on {s['writer'].get('host')}"

@@ -5,13 +5,19 @@ This is the only module of the project that imports zarr. The layout (see ``docs
     STORE/                      zarr format 2 group, root attrs: layout, version, fps, units,
       data/<key>                camera, producer; per-frame arrays, all episodes concatenated
       meta/episode_ends         int64 (E,), cumulative frame count after each episode
-      meta/<key>                one row per episode: subtask, peg, peg_px, instrument, ...
+      meta/<key>                one row per episode: subtask, peg, peg_px, ..., digest, row_digest
     STORE.lock                  beside the store: the writer's lock (pid, host)
 
 Crash safety: a writer buffers an episode in memory and commits it data first, then the episode
 metadata, then ``meta/episode_ends`` last; ``episode_ends`` is the commit record. A killed writer
 leaves arrays longer than what ``episode_ends`` commits; readers ignore that torn tail and the next
 writer trims it. Each chunk file is replaced atomically by zarr's LocalStore (zarr >= 3.1.3).
+
+Hostile input: every ``.zarray`` is read as JSON and its codecs checked against an allow-list
+(the two Blosc zstd compressors written here, vlen-utf8 on strings) before zarr builds any codec;
+every chunk's Blosc header is checked against its file before it is decoded, so no decompressor
+sees a short buffer; meta rows are range-checked and (format v2) digested, and the reader checks
+an episode's digests when it reads it. See docs/FORMAT.md.
 """
 
 from __future__ import annotations
@@ -258,14 +264,38 @@ def _read_rows(
 def _check_chunk_files(
     path: Path, name: str, arr: zarr.Array, start: int, stop: int, *, missing_ok: bool = False
 ) -> None:
+    """Raise StoreError naming the first unsound chunk file of rows [start, stop)."""
+    for problem in _unsound_chunks(path, name, arr, start, stop, missing_ok=missing_ok):
+        raise StoreError(problem)
+
+
+def _unsound_chunks(
+    path: Path, name: str, arr: zarr.Array, start: int, stop: int, *, missing_ok: bool
+) -> Iterator[str]:
+    """'chunk file <name>/<key> <problem>' for each unsound chunk file of rows [start, stop)."""
     strings = arr.dtype.kind in "OT"
     expected = None if strings else math.prod(arr.chunks) * arr.dtype.itemsize
     folder = path / name
     for _, key in _chunk_keys(arr, start, stop):
         problem = _blosc_problem(folder / key, expected)
-        if problem is None or (missing_ok and problem == _MISSING):
-            continue
-        raise StoreError(f"chunk file {name}/{key} {problem}")
+        if problem is not None and not (missing_ok and problem == _MISSING):
+            yield f"chunk file {name}/{key} {problem}"
+
+
+def _header_scan(insp: _Inspection, path: Path) -> list[str]:
+    """One line per array with unsound chunk headers in its committed rows (reads no data).
+
+    Missing chunk files are left to `_missing_chunks`, which reports them already.
+    """
+    arrays = [(f"data/{k}", a, insp.num_frames) for k, a in sorted(insp.data.items())]
+    arrays += [(f"meta/{k}", a, insp.num_episodes) for k, a in sorted(insp.meta.items())]
+    problems = []
+    for name, arr, rows in arrays:
+        bad = list(_unsound_chunks(path, name, arr, 0, rows, missing_ok=True))
+        if bad:
+            more = f" (and {len(bad) - 1} more chunk file(s) of {name})" if len(bad) > 1 else ""
+            problems.append(f"{bad[0]}{more}")
+    return problems
 
 
 @dataclass
@@ -448,6 +478,8 @@ def _missing_chunks(path: Path, name: str, arr: zarr.Array, rows: int) -> list[s
 def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckReport:
     """Check every invariant of a store; with ``deep`` also decode all data and check digests.
 
+    Without ``deep`` it still reads every chunk's Blosc header (not its data) and the meta rows.
+
     Never raises on a damaged store: the problems are in the report.
     """
     path = Path(path)
@@ -464,6 +496,8 @@ def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckRepo
     report.errors += insp.errors
     report.warnings += insp.warnings
     report.num_episodes, report.num_frames = insp.num_episodes, insp.num_frames
+    if not report.errors:
+        report.errors += _header_scan(insp, path)
     holder = read_holder(path)
     if holder and holder.get("problem"):
         report.warnings.append(
@@ -474,7 +508,7 @@ def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckRepo
         report.warnings.append(
             f"open for writing by pid {holder.get('pid')} on {holder.get('host')}"
         )
-    if report.errors:
+    if insp.errors:
         return report
     try:
         reader = DemoReader(path, _inspection=insp)
@@ -805,8 +839,9 @@ class DemoWriter:
                 "%s is format v%d: appending v%d rows (meta rows not digested); record into a"
                 " new store for v%d", path, insp.attrs["version"], insp.attrs["version"], VERSION,
             )  # fmt: skip
-        for key, arr in insp.data.items() if total else ():  # the next commit rewrites
-            _check_chunk_files(path, f"data/{key}", arr, total - 1, total)  # the last chunk
+        if total:  # the next commit rewrites the chunk that holds the last committed frame
+            for key, arr in insp.data.items():
+                _check_chunk_files(path, f"data/{key}", arr, total - 1, total)
         self._meta_arrays = {
             k: a.with_config({"write_empty_chunks": True}) for k, a in insp.meta.items()
         }

@@ -321,7 +321,7 @@ def test_corrupt_chunk_bytes_and_altered_data_are_caught(store: Path) -> None:
     with pytest.raises(StoreError, match="cannot be decoded"):
         r.episode(0)
     assert any("cannot be decoded" in e for e in check_store(store).errors)
-    assert check_store(store, deep=False).ok
+    assert "shorter than a Blosc header" in check_store(store, deep=False).errors[0]
 
 
 def test_altered_data_fails_digest(store: Path) -> None:

@@ -7,6 +7,7 @@ signal exit instead of taking the test run down with it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import struct
@@ -87,6 +88,19 @@ def test_damage_is_refused_without_a_crash(store: Path, kind: str, seed: int) ->
     assert any(expect in ln for ln in reader_err), (expect, res.stderr)
 
 
+NEEDS_DECODING = {"altered-data", "flipped-body"}  # sound headers: only the digest tells
+
+
+@pytest.mark.parametrize("kind", sorted(set(DAMAGES) - NEEDS_DECODING))
+def test_quick_verify_and_info_see_every_damage_that_needs_no_decoding(
+    store: Path, kind: str
+) -> None:
+    DAMAGES[kind](store, np.random.default_rng([0, 17]))
+    assert not check_store(store, deep=False).ok
+    with contextlib.suppress(StoreError):  # info may refuse the store outright: as good
+        assert store_summary(store)["problems"]
+
+
 def test_an_undamaged_copy_passes_the_same_driver(store: Path) -> None:
     res = run_driver(store)
     assert res.returncode == 2, res.stderr  # both accepted it (0, 0)
@@ -108,7 +122,11 @@ def test_chunk_shorter_than_a_header(store: Path, cut: int) -> None:
     with pytest.raises(EpisodeError, match="shorter than a Blosc header") as e:
         DemoReader(store).episode(0)
     assert e.value.index == 0 and "data/rgb/2.0.0.0" in e.value.reason
-    assert check_store(store, deep=False).ok  # the quick check does not open chunks
+    quick = check_store(store, deep=False)  # reads the headers, not the data
+    assert quick.errors == [
+        f"chunk file data/rgb/2.0.0.0 is {cut} bytes, shorter than a Blosc header (16 bytes)"
+    ]
+    assert quick.errors[0] in store_summary(store)["problems"]
 
 
 def test_truncated_chunk_names_both_sizes(store: Path) -> None:
@@ -215,7 +233,7 @@ def test_meta_row_out_of_range(store: Path, key, value, reason) -> None:
     _set(store, key, 1, value)
     quick = check_store(store, deep=False)
     assert any(e.startswith("episode 1: bad meta row: ") and reason in e for e in quick.errors)
-    assert reason in store_summary(store)["bad_meta_rows"]["1"]  # info shows it too
+    assert any(reason in p for p in store_summary(store)["problems"])  # info shows it too
     r = DemoReader(store, verify_digests=False)  # range checks do not depend on digests
     with pytest.raises(EpisodeError, match="bad meta row") as e:
         r.episode(1)
