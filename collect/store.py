@@ -177,7 +177,7 @@ def _array_codec_problems(name: str, spec: dict[str, Any]) -> list[str]:
         listed = filters if isinstance(filters, list) else [filters]
         ids = [f.get("id") if isinstance(f, dict) else f for f in listed]
         bad = [i for i in ids if not (strings and i == "vlen-utf8")] or ids
-        what = f"codec {bad[0]!r} (filter)" if bad else "no vlen-utf8 filter on a string array"
+        what = f"codec {bad[0]!r} (filter)" if bad else "a string array without vlen-utf8"
         problems.append(f"{name}: {what} is not allowed; {allowed}")
     comp = spec.get("compressor")
     if comp not in ALLOWED_COMPRESSORS:

@@ -208,7 +208,9 @@ def test_compressor_outside_the_allow_list(store: Path, array, compressor, messa
 def test_string_array_without_vlen_utf8_is_refused(store: Path) -> None:
     spec_file = store / "meta" / "subtask" / ".zarray"
     spec_file.write_text(json.dumps({**json.loads(spec_file.read_text()), "filters": None}))
-    with pytest.raises(StoreError, match="meta/subtask: no vlen-utf8 filter"):
+    with pytest.raises(
+        StoreError, match="meta/subtask: a string array without vlen-utf8 is not allowed"
+    ):
         DemoReader(store)
 
 
