@@ -15,13 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from conftest import SMALL_STORE_HW
 
 from collect.lock import lock_path
 from collect.schema import StoreError, StoreLockedError
 from collect.store import DemoReader, DemoWriter, check_store
 from collect.synthetic import store_attrs, synthetic_episode
 
-H, W = 12, 16
+H, W = SMALL_STORE_HW
 
 
 def write_episodes(path: Path, indices: range, **open_kw) -> None:
@@ -44,25 +45,16 @@ def assert_episode_is(ep, i: int) -> None:
         assert ep.meta[key] == pytest.approx(value), key
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("template") / "demos"
-    write_episodes(path, range(5))
-    return path
-
-
 @pytest.fixture
-def store(tmp_path: Path, template: Path) -> Path:
-    """A fresh copy of a five-episode store."""
-    path = tmp_path / "demos"
-    shutil.copytree(template, path)
-    return path
+def store(small_store: Path) -> Path:
+    """A fresh copy of a five-episode store (episodes 0..4 of ``synthetic_episode``)."""
+    return small_store
 
 
 def test_round_trip(store: Path) -> None:
     r = DemoReader(store)
     assert len(r) == 5
-    assert r.attrs["layout"] == "ivs-demo" and r.attrs["version"] == 1
+    assert r.attrs["layout"] == "ivs-demo" and r.attrs["version"] == 2
     assert r.attrs["fps"] == 5.0 and r.attrs["units"]["length"] == "mm"
     assert r.attrs["producer"]["tool"] == "ivs-collect"
     assert set(r.data_keys) == {"rgb", "encoder_xy", "roll", "jaw_open", "t", "sim_true_tip_xy"}
@@ -278,7 +270,7 @@ def damage_missing_ends(path: Path) -> None:
 
 def damage_version(path: Path) -> None:
     attrs = json.loads((path / ".zattrs").read_text())
-    (path / ".zattrs").write_text(json.dumps({**attrs, "version": 2}))
+    (path / ".zattrs").write_text(json.dumps({**attrs, "version": 99}))
 
 
 def damage_layout(path: Path) -> None:
@@ -305,7 +297,7 @@ def damage_not_zarr(path: Path) -> None:
         (damage_truncate, "truncated array: data/encoder_xy has"),
         (damage_missing_chunk, "truncated array: data/rgb is missing 1 chunk"),
         (damage_missing_ends, "missing meta/episode_ends"),
-        (damage_version, "unsupported ivs-demo version 2"),
+        (damage_version, "unsupported ivs-demo version 99"),
         (damage_layout, "not an ivs-demo store"),
         (damage_non_monotonic, "non-monotonic meta/episode_ends at episode 2"),
         (damage_meta_short, "inconsistent lengths: meta/peg has 3 rows"),
@@ -329,7 +321,7 @@ def test_corrupt_chunk_bytes_and_altered_data_are_caught(store: Path) -> None:
     with pytest.raises(StoreError, match="cannot be decoded"):
         r.episode(0)
     assert any("cannot be decoded" in e for e in check_store(store).errors)
-    assert check_store(store, deep=False).ok
+    assert "shorter than a Blosc header" in check_store(store, deep=False).errors[0]
 
 
 def test_altered_data_fails_digest(store: Path) -> None:
