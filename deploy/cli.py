@@ -12,6 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
+from .daemon import add_serve_args
 from .eval import EvalConfig, evaluate, write_json
 
 
@@ -115,12 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--json", type=Path, default=None, help="write the summary here")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_eval)
-    try:
-        from .daemon import add_serve_args
-    except ImportError:  # pragma: no cover - daemon missing from a partial install
-        add_serve_args = None
-    if add_serve_args is not None:
-        add_serve_args(sub)
+    add_serve_args(sub)
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -19,6 +19,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import stat
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -29,19 +31,91 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+# --- the model format (this reader owns it; train/export.py imports these) -------------------
 FORMAT = "ivs-ensemble"
+FORMAT_VERSION = 1  # what train/export.py writes
 SUPPORTED_FORMAT_VERSIONS = (1,)
-METADATA_KEY = "ivs"
+METADATA_KEY = "ivs"  # metadata_props key of the JSON document
 IMAGE_INPUT = "image"
 SUBTASK_INPUT = "subtask"
 ACTION_OUTPUT = "action"
 P_TERM_OUTPUT = "p_term"
-#: Subtask names the controller needs the model to know.
-REQUIRED_SUBTASKS = ("pick", "place")
+#: The subtask input is an index into this list; a model must carry exactly this order.
+SUBTASKS = ("pick", "place")
+REQUIRED_SUBTASKS = SUBTASKS
+
+# --- what this deploy lets a model ask for (docs/DEPLOY.md, "Limits") ------------------------
+#: A model file sets the loop's pace; it may not set it beyond these, whatever it says.
+MAX_RATE_HZ = 30.0  # corrective updates per second (the paper runs 10)
+MIN_RATE_HZ = 1.0  # slower loops would sleep through the correction's time limit
+MAX_LAMBDA_MM = 2.0  # one corrective step (the paper's lambda is 1 mm)
+MIN_LAMBDA_MM = 0.05
+#: The resulting commanded speed cap: one step per tick at the highest rate.
+MAX_SPEED_MM_S = MAX_RATE_HZ * MAX_LAMBDA_MM
+MAX_MEMBERS = 64
+MAX_INPUT_PX = 1024  # crop height/width
+MAX_NU_MM = 50.0
+MAX_MODEL_BYTES = 1 << 30  # a bigger file is not an IVS ensemble
 
 
 class ModelContractError(ValueError):
     """The model file does not match the contract the control loop needs; refuse to start."""
+
+
+class ModelFileError(ModelContractError):
+    """``--model`` is not a regular, readable, non-empty file."""
+
+
+def read_model_file(path: str | Path, max_bytes: int = MAX_MODEL_BYTES) -> bytes:
+    """The bytes of a model file, or ``ModelFileError``/``FileNotFoundError`` saying exactly
+    what the path is instead (missing, a directory, a device, a FIFO, unreadable, empty, huge).
+
+    Opened non-blocking so a FIFO cannot hang the caller; checked on the open descriptor.
+    """
+    where = f"model {path}"
+    try:
+        st = os.stat(path)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{where}: no such file") from e
+    except OSError as e:
+        raise ModelFileError(f"{where}: cannot stat it ({e.strerror})") from e
+    _check_regular(st.st_mode, where)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except PermissionError as e:
+        raise ModelFileError(f"{where}: is not readable (permission denied)") from e
+    except OSError as e:
+        raise ModelFileError(f"{where}: cannot open it ({e.strerror})") from e
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        _check_regular(st.st_mode, where)
+        if st.st_size == 0:
+            raise ModelFileError(f"{where}: is empty (0 bytes)")
+        if st.st_size > max_bytes:
+            raise ModelFileError(f"{where}: is {st.st_size} bytes, over the {max_bytes} limit")
+        try:
+            return f.read(max_bytes + 1)
+        except OSError as e:
+            raise ModelFileError(f"{where}: cannot read it ({e.strerror})") from e
+
+
+def _check_regular(mode: int, where: str) -> None:
+    if stat.S_ISREG(mode):
+        return
+    kind = (
+        "a directory"
+        if stat.S_ISDIR(mode)
+        else "a FIFO (named pipe)"
+        if stat.S_ISFIFO(mode)
+        else "a character device"
+        if stat.S_ISCHR(mode)
+        else "a block device"
+        if stat.S_ISBLK(mode)
+        else "a socket"
+        if stat.S_ISSOCK(mode)
+        else "not a regular file"
+    )
+    raise ModelFileError(f"{where}: is {kind}, not a regular model file")
 
 
 @dataclass(frozen=True)
@@ -98,9 +172,9 @@ class EnsembleMetadata:
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
-def _need(d: Mapping[str, Any], key: str, where: str) -> Any:
+def _need(d: Mapping[str, Any], key: str, where: str, prefix: str = "") -> Any:
     if key not in d:
-        raise ModelContractError(f"{where}: metadata field '{key}' is missing")
+        raise ModelContractError(f"{where}: metadata field '{prefix}{key}' is missing")
     return d[key]
 
 
@@ -124,16 +198,63 @@ def _float(value: Any, name: str, where: str, lo: float, hi: float, lo_open: boo
     return float(value)
 
 
+def _limited(value: Any, name: str, where: str, lo: float, hi: float, limit: str) -> float:
+    """A number the robot's pace depends on: refused above this deploy's limit, named."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok:
+        raise ModelContractError(f"{where}: '{name}' must be a number, got {value!r}")
+    if not lo <= value <= hi:
+        raise ModelContractError(
+            f"{where}: '{name}' is {value!r}, outside this deploy's limit {lo}..{hi} "
+            f"({limit}; docs/DEPLOY.md, Limits)"
+        )
+    return float(value)
+
+
+def _str(value: Any, name: str, where: str, optional: bool = True) -> str | None:
+    if value is None and optional:
+        return None
+    if not isinstance(value, str):
+        raise ModelContractError(f"{where}: '{name}' must be a string, got {value!r}")
+    return value
+
+
+def _obj(value: Any, name: str, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ModelContractError(f"{where}: '{name}' must be a JSON object, got {value!r}")
+    return value
+
+
+def _parse_input(inp: Any, where: str) -> tuple[str, int, int, int]:
+    inp = _obj(inp, "input", where)
+    name = _need(inp, "name", where, "input.")
+    if name != IMAGE_INPUT:
+        raise ModelContractError(f"{where}: input.name is {name!r}, expected {IMAGE_INPUT!r}")
+    height = _int(_need(inp, "height", where, "input."), "input.height", where, 1, MAX_INPUT_PX)
+    width = _int(_need(inp, "width", where, "input."), "input.width", where, 1, MAX_INPUT_PX)
+    channels = _int(_need(inp, "channels", where, "input."), "input.channels", where, 1)
+    if channels != 3:
+        raise ModelContractError(f"{where}: input.channels is {channels}, expected 3 (RGB)")
+    if inp.get("dtype", "uint8") != "uint8":
+        raise ModelContractError(f"{where}: input.dtype is {inp.get('dtype')!r}, expected 'uint8'")
+    if inp.get("layout", "NHWC") != "NHWC":
+        raise ModelContractError(f"{where}: input.layout is {inp.get('layout')!r}, expected 'NHWC'")
+    return name, height, width, channels
+
+
 def parse_metadata(
     raw: str | Mapping[str, Any],
     where: str = "model",
-    required_subtasks: Sequence[str] = REQUIRED_SUBTASKS,
+    required_subtasks: Sequence[str] = SUBTASKS,
 ) -> EnsembleMetadata:
-    """Parse and validate the ``ivs`` metadata JSON (or dict). Raises ``ModelContractError``."""
+    """Parse and validate the ``ivs`` metadata JSON (or dict). Raises ``ModelContractError``
+    naming the field. ``subtasks`` must equal ``required_subtasks`` in order (the graph's
+    subtask input indexes it); ``rate_hz`` and ``lambda_mm`` must be within this deploy's
+    limits (``MAX_RATE_HZ``, ``MAX_LAMBDA_MM``)."""
     if isinstance(raw, str):
         try:
             d = json.loads(raw)
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, RecursionError) as e:
             raise ModelContractError(f"{where}: 'ivs' metadata is not valid JSON ({e})") from e
     else:
         d = dict(raw)
@@ -143,50 +264,36 @@ def parse_metadata(
     if fmt != FORMAT:
         raise ModelContractError(f"{where}: format is {fmt!r}, expected {FORMAT!r}")
     version = _need(d, "format_version", where)
-    if version not in SUPPORTED_FORMAT_VERSIONS or isinstance(version, bool):
+    if isinstance(version, bool) or version not in SUPPORTED_FORMAT_VERSIONS:
         raise ModelContractError(
             f"{where}: format_version {version!r} is not supported by this deploy "
             f"(supported: {list(SUPPORTED_FORMAT_VERSIONS)}); re-export the model or upgrade deploy"
         )
-    inp = _need(d, "input", where)
-    if not isinstance(inp, dict):
-        raise ModelContractError(f"{where}: 'input' must be an object")
-    name = _need(inp, "name", where)
-    if name != IMAGE_INPUT:
-        raise ModelContractError(f"{where}: input.name is {name!r}, expected {IMAGE_INPUT!r}")
-    height = _int(_need(inp, "height", where), "input.height", where, 1)
-    width = _int(_need(inp, "width", where), "input.width", where, 1)
-    channels = _int(_need(inp, "channels", where), "input.channels", where, 1)
-    if channels != 3:
-        raise ModelContractError(f"{where}: input.channels is {channels}, expected 3 (RGB)")
-    if inp.get("dtype", "uint8") != "uint8":
-        raise ModelContractError(f"{where}: input.dtype is {inp.get('dtype')!r}, expected 'uint8'")
-    if inp.get("layout", "NHWC") != "NHWC":
-        raise ModelContractError(f"{where}: input.layout is {inp.get('layout')!r}, expected 'NHWC'")
+    name, height, width, channels = _parse_input(_need(d, "input", where), where)
     subtasks = _need(d, "subtasks", where)
-    if (
-        not isinstance(subtasks, list)
-        or not subtasks
-        or not all(isinstance(s, str) for s in subtasks)
-        or len(set(subtasks)) != len(subtasks)
-    ):
-        raise ModelContractError(f"{where}: 'subtasks' must be a list of distinct names")
-    missing = [s for s in required_subtasks if s not in subtasks]
-    if missing:
+    if subtasks != list(required_subtasks):
         raise ModelContractError(
-            f"{where}: subtasks {subtasks} lack {missing} that the controller needs"
+            f"{where}: 'subtasks' is {subtasks!r}, expected exactly {list(required_subtasks)} "
+            "(the subtask input indexes this list, so the order matters)"
         )
-    members = _int(_need(d, "members", where), "members", where, 1)
-    preprocess = _need(d, "preprocess", where)
-    if not isinstance(preprocess, dict):
-        raise ModelContractError(f"{where}: 'preprocess' must be an object (PreprocessConfig)")
-    lambda_mm = _float(_need(d, "lambda_mm", where), "lambda_mm", where, 0.0, 10.0)
+    members = _int(_need(d, "members", where), "members", where, 1, MAX_MEMBERS)
+    preprocess = _obj(_need(d, "preprocess", where), "preprocess", where)
+    lambda_mm = _limited(
+        _need(d, "lambda_mm", where),
+        "lambda_mm",
+        where,
+        MIN_LAMBDA_MM,
+        MAX_LAMBDA_MM,
+        "one corrective step, mm",
+    )
     nu = d.get("nu_mm")
-    nu_mm = None if nu is None else _float(nu, "nu_mm", where, 0.0, 50.0, lo_open=False)
+    nu_mm = None if nu is None else _float(nu, "nu_mm", where, 0.0, MAX_NU_MM, lo_open=False)
     omega = _float(_need(d, "omega", where), "omega", where, 0.0, 1.0)
     kappa = _int(_need(d, "kappa", where), "kappa", where, 1, members)
-    rate_hz = _float(d.get("rate_hz", 10.0), "rate_hz", where, 0.0, 1000.0)
-    train = d.get("train") or {}
+    rate_hz = _limited(
+        d.get("rate_hz", 10.0), "rate_hz", where, MIN_RATE_HZ, MAX_RATE_HZ, "updates per second"
+    )
+    train = d.get("train")
     return EnsembleMetadata(
         format_version=int(version),
         input_name=name,
@@ -201,10 +308,10 @@ def parse_metadata(
         omega=omega,
         kappa=kappa,
         rate_hz=rate_hz,
-        data_fingerprint=d.get("data_fingerprint"),
-        git_rev=d.get("git_rev"),
-        created=d.get("created"),
-        train=dict(train) if isinstance(train, dict) else {},
+        data_fingerprint=_str(d.get("data_fingerprint"), "data_fingerprint", where),
+        git_rev=_str(d.get("git_rev"), "git_rev", where),
+        created=_str(d.get("created"), "created", where),
+        train={} if train is None else dict(_obj(train, "train", where)),
         raw=d,
     )
 
@@ -238,10 +345,10 @@ class OnnxEnsemble:
     Args:
         path: the ``.onnx`` file written by ``train/export.py``.
         members: use the first ``j`` members (None: all K). Must be 1..K.
-        threads: onnxruntime intra-op threads (1 is plenty at 10 Hz; see BRIEF section 8).
+        threads: onnxruntime intra-op threads (1 is plenty at 10 Hz: docs/DEPLOY.md).
         omega, kappa: override the metadata's termination threshold and vote count.
         warmup: queries run at load time so the first real query is not slow.
-        required_subtasks: subtask names the caller needs; missing ones refuse to load.
+        required_subtasks: the subtask list the model must carry, in this order.
     """
 
     def __init__(
@@ -252,13 +359,12 @@ class OnnxEnsemble:
         omega: float | None = None,
         kappa: int | None = None,
         warmup: int = 3,
-        required_subtasks: Sequence[str] = REQUIRED_SUBTASKS,
+        required_subtasks: Sequence[str] = SUBTASKS,
         providers: Sequence[str] = ("CPUExecutionProvider",),
     ) -> None:
         self.path = Path(path)
         where = f"model {self.path}"
-        if not self.path.is_file():
-            raise FileNotFoundError(f"{where}: no such file")
+        data = read_model_file(self.path)
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
         ort = _import_onnxruntime()
@@ -268,9 +374,7 @@ class OnnxEnsemble:
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
-            self._session = ort.InferenceSession(
-                str(self.path), sess_options=opts, providers=list(providers)
-            )
+            self._session = ort.InferenceSession(data, sess_options=opts, providers=list(providers))
         except Exception as e:  # onnxruntime raises its own exception types
             raise ModelContractError(f"{where}: onnxruntime cannot load it ({e})") from e
         raw = self._session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)

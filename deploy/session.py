@@ -1,21 +1,31 @@
 """The daemon's session: one loaded model and one connected backend (simulator or dVRK).
 
-``build_session(args)`` is what ``ivs-deploy serve`` calls. A session runs one motion job at a
-time (the daemon serialises them); every wait goes through an abortable clock, so an abort stops
-a coarse motion as well as a correction within one control tick, and the robot holds.
+``build_session(cfg)`` (a ``SessionConfig``) is what ``ivs-deploy serve`` calls. A session runs
+one motion job at a time (the daemon serialises them); every wait goes through an abortable
+clock, so an abort stops a coarse motion as well as a correction within one control tick, and
+the robot holds. ``check_subtask`` refuses, before anything moves, a subtask the session cannot
+do in its current state (a pick while holding a block, a place with empty jaws, a simulator pick
+without a block id).
+
+The correction loop's pace comes from the model (rate, step) but never beyond this deploy's
+limits (``deploy.onnx_policy.MAX_RATE_HZ``, ``MAX_LAMBDA_MM``, ``MAX_SPEED_MM_S``): a session
+whose resolved servo settings exceed them refuses to start.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from .coarse import PEGS_MM, CoarseConfig, CoarsePolicy, PickPlan
+from .onnx_policy import MAX_LAMBDA_MM, MAX_RATE_HZ, MAX_SPEED_MM_S
 from .servo import ServoConfig, VisualServo
 from .timing import CycleTimer
 from .trial import pick, place, run_trial, summarize
@@ -23,8 +33,72 @@ from .trial import pick, place, run_trial, summarize
 log = logging.getLogger(__name__)
 
 
+BACKENDS = ("sim", "dvrk")
+
+
 class Aborted(RuntimeError):
     """The current job was aborted; the robot holds."""
+
+
+class SubtaskRefused(ValueError):
+    """A subtask this session will not start in its current state; ``status`` is the HTTP
+    status the daemon answers (409: wrong state now, 422: never possible on this backend)."""
+
+    def __init__(self, message: str, status: int = 409) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """What ``build_session`` needs: the model, how to query it, and the backend."""
+
+    model: str  # the exported ONNX ensemble
+    ensemble_size: int | None = None  # use the first K members (None: all)
+    threads: int = 1  # onnxruntime intra-op threads
+    omega: float | None = None  # termination threshold override (None: the model's)
+    kappa: int | None = None  # members that must agree override (None: the model's)
+    backend: str = "sim"  # "sim" (sim2d) or "dvrk"
+    instrument: str = "A"  # sim: instrument profile name or TOML path
+    sim_seed: int = 0  # sim: seed of the first scene
+    realtime: bool = False  # sim: pace simulated time to the wall clock
+    #: dvrk: the hardware options (name, value) of ``deploy.dvrk.add_hardware_args``
+    hardware: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, str) or not self.model:
+            raise ValueError("SessionConfig.model must be a path")
+        if self.backend not in BACKENDS:
+            raise ValueError(
+                f"SessionConfig.backend must be one of {BACKENDS}, got {self.backend!r}"
+            )
+        for name, lo in (("threads", 1), ("ensemble_size", 1), ("kappa", 1)):
+            v = getattr(self, name)
+            if v is None and name != "threads":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"SessionConfig.{name} must be an integer >= {lo}, got {v!r}")
+        if self.omega is not None and not (
+            isinstance(self.omega, (int, float))
+            and math.isfinite(self.omega)
+            and 0 < self.omega <= 1
+        ):
+            raise ValueError(f"SessionConfig.omega must be in (0, 1], got {self.omega!r}")
+
+
+def check_pace(servo_cfg: ServoConfig) -> None:
+    """Refuse resolved servo settings beyond this deploy's limits (docs/DEPLOY.md, Limits)."""
+    rate, step, speed = servo_cfg.rate_hz or 0.0, servo_cfg.step_mm or 0.0, servo_cfg.speed_mm_s
+    if rate > MAX_RATE_HZ:
+        raise ValueError(f"correction rate {rate} Hz is over the limit MAX_RATE_HZ={MAX_RATE_HZ}")
+    if min(step, servo_cfg.max_step_mm) > MAX_LAMBDA_MM:
+        raise ValueError(
+            f"corrective step {step} mm is over the limit MAX_LAMBDA_MM={MAX_LAMBDA_MM}"
+        )
+    if speed is not None and speed > MAX_SPEED_MM_S:
+        raise ValueError(
+            f"correction speed {speed} mm/s is over the limit MAX_SPEED_MM_S={MAX_SPEED_MM_S}"
+        )
 
 
 class AbortableClock:
@@ -75,6 +149,7 @@ class RobotSession:
         self.servo = VisualServo(
             policy, clock=self.clock, cfg=servo_cfg or ServoConfig(record_trace=False)
         )
+        check_pace(self.servo.cfg)
         self.servo.check(camera.read().rgb.shape)
         self.coarse = CoarsePolicy(robot, self.clock, coarse_cfg)
         self.timer = CycleTimer()
@@ -115,6 +190,22 @@ class RobotSession:
             self.robot.hold()
 
     # --- the session interface ------------------------------------------------------------------
+    def check_subtask(self, *, kind: str, peg: int | None, block: int | None) -> None:
+        """Refuse (``SubtaskRefused``) a subtask that cannot start now; called before the job."""
+        if self.world is None:
+            if peg is None:
+                raise SubtaskRefused("on the dVRK a subtask needs the target peg id 'peg'", 422)
+            return
+        if kind == "pick":
+            if self._held is not None:
+                raise SubtaskRefused(
+                    f"the jaws hold block {self._held.block_id}: place it before the next pick"
+                )
+            if block is None:
+                raise SubtaskRefused("on the simulator a pick needs the block id 'block'", 422)
+        elif self._held is None:
+            raise SubtaskRefused("place needs a block in the jaws: run a pick first")
+
     def run_trial(self, *, seed: int, abort: threading.Event) -> dict:
         if self.world is None:
             raise ValueError("full trials need the simulator backend (perception and referee)")
@@ -150,6 +241,7 @@ class RobotSession:
                     (self.coarse.complete_pick if kind == "pick" else self.coarse.complete_place)()
                 return {"status": corr["status"], "correction": corr}
             corrector = self._corrector(abort)
+            self.check_subtask(kind=kind, peg=peg, block=block)
             if kind == "pick":
                 if block is None:
                     raise ValueError("pick needs a block id")
@@ -198,21 +290,21 @@ class RobotSession:
             log.warning("disconnect failed: %s", e)
 
 
-def build_session(args: argparse.Namespace) -> RobotSession:
+def build_session(cfg: SessionConfig) -> RobotSession:
     """``ivs-deploy serve``: load the model once (warm), connect the backend."""
     from .onnx_policy import OnnxEnsemble
 
     policy = OnnxEnsemble(
-        args.model,
-        members=args.ensemble_size,
-        threads=args.threads,
-        omega=args.omega,
-        kappa=args.kappa,
+        cfg.model,
+        members=cfg.ensemble_size,
+        threads=cfg.threads,
+        omega=cfg.omega,
+        kappa=cfg.kappa,
     )
-    if args.backend == "sim":
+    if cfg.backend == "sim":
         from .sim_backend import SimSession
 
-        s = SimSession.make(args.instrument, args.sim_seed, render=True)
+        s = SimSession.make(cfg.instrument, cfg.sim_seed, render=True)
         return RobotSession(
             "sim",
             s.robot,
@@ -222,12 +314,13 @@ def build_session(args: argparse.Namespace) -> RobotSession:
             perceive=s.perceive,
             referee=s.referee,
             world=s.world,
-            realtime=bool(getattr(args, "realtime", False)),
+            realtime=cfg.realtime,
         )
     from .clock import WallClock
     from .dvrk import hardware_from_args
 
     clock = WallClock()
-    robot, camera = hardware_from_args(args, clock)
+    # deploy.dvrk builds the hardware from its own options; they travel here as plain pairs
+    robot, camera = hardware_from_args(argparse.Namespace(**dict(cfg.hardware)), clock)
     robot.connect()
     return RobotSession("dvrk", robot, camera, clock, policy)

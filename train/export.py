@@ -29,6 +29,15 @@ import onnxruntime as ort
 import torch
 from safetensors.torch import load_file
 
+from deploy.onnx_policy import (  # the reader owns the model format
+    ACTION_OUTPUT,
+    FORMAT,
+    FORMAT_VERSION,
+    IMAGE_INPUT,
+    METADATA_KEY,
+    P_TERM_OUTPUT,
+    SUBTASK_INPUT,
+)
 from train.checkpoint import atomic_write_bytes
 from train.fit import VAL_SAMPLE, load_run
 from train.model import SUBTASKS, Ensemble
@@ -37,8 +46,6 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ExportError", "ExportReport", "export", "export_model", "ivs_metadata"]
 
-FORMAT = "ivs-ensemble"
-FORMAT_VERSION = 1
 OPSET = 17
 RATE_HZ = 10.0
 PARITY_TOL = 1e-4
@@ -94,7 +101,7 @@ def ivs_metadata(
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "input": {
-            "name": "image",
+            "name": IMAGE_INPUT,
             "height": crop_size,
             "width": crop_size,
             "channels": 3,
@@ -102,10 +109,10 @@ def ivs_metadata(
             "layout": "NHWC",
         },
         "outputs": {
-            "action": "float32 (K, N, 2) mm, robot base frame, length ~ lambda",
-            "p_term": "float32 (K, N) termination probability per member",
+            ACTION_OUTPUT: "float32 (K, N, 2) mm, robot base frame, length ~ lambda",
+            P_TERM_OUTPUT: "float32 (K, N) termination probability per member",
         },
-        "subtask_input": "subtask int64 (N,): index into subtasks",
+        "subtask_input": f"{SUBTASK_INPUT} int64 (N,): index into subtasks",
         "subtasks": list(SUBTASKS),
         "members": members,
         "preprocess": preprocess,
@@ -137,13 +144,13 @@ def export_model(model: Ensemble, metadata: dict[str, Any] | None = None) -> onn
             model,
             (image, subtask),
             buf,
-            input_names=["image", "subtask"],
-            output_names=["action", "p_term"],
+            input_names=[IMAGE_INPUT, SUBTASK_INPUT],
+            output_names=[ACTION_OUTPUT, P_TERM_OUTPUT],
             dynamic_axes={
-                "image": {0: "N"},
-                "subtask": {0: "N"},
-                "action": {1: "N"},
-                "p_term": {1: "N"},
+                IMAGE_INPUT: {0: "N"},
+                SUBTASK_INPUT: {0: "N"},
+                ACTION_OUTPUT: {1: "N"},
+                P_TERM_OUTPUT: {1: "N"},
             },
             opset_version=OPSET,
             do_constant_folding=True,
@@ -154,7 +161,7 @@ def export_model(model: Ensemble, metadata: dict[str, Any] | None = None) -> onn
     proto.doc_string = "IVS ensemble: uint8 NHWC crops + subtask -> per-member action, p_term"
     if metadata is not None:
         entry = proto.metadata_props.add()
-        entry.key, entry.value = "ivs", json.dumps(metadata, sort_keys=True)
+        entry.key, entry.value = METADATA_KEY, json.dumps(metadata, sort_keys=True)
     onnx.checker.check_model(proto)
     return proto
 
@@ -179,7 +186,7 @@ def check_parity(
     """Max abs differences: onnxruntime vs torch on all crops, onnx.reference on a few."""
     data = proto.SerializeToString()
     sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
-    got = sess.run(["action", "p_term"], {"image": image, "subtask": subtask})
+    got = sess.run([ACTION_OUTPUT, P_TERM_OUTPUT], {IMAGE_INPUT: image, SUBTASK_INPUT: subtask})
     ort_err = _max_abs(got, _torch_outputs(model, image, subtask))
     ref_err = None
     if reference_frames > 0:
@@ -187,7 +194,9 @@ def check_parity(
 
         n = min(reference_frames, len(image))
         t0 = time.perf_counter()
-        ref = ReferenceEvaluator(proto).run(None, {"image": image[:n], "subtask": subtask[:n]})
+        ref = ReferenceEvaluator(proto).run(
+            None, {IMAGE_INPUT: image[:n], SUBTASK_INPUT: subtask[:n]}
+        )
         ref_err = _max_abs(
             [np.asarray(r) for r in ref], _torch_outputs(model, image[:n], subtask[:n])
         )

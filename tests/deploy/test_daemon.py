@@ -34,6 +34,7 @@ from deploy.daemon import (
 from deploy.interfaces import Frame, Pose
 from deploy.onnx_policy import vote
 from deploy.servo import ServoConfig, run_correction
+from deploy.session import SessionConfig
 
 TOKEN = "s3cret-token-0123456789"
 
@@ -457,25 +458,25 @@ def test_cli_args(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_cmd_serve_builds_session_then_serves(monkeypatch: pytest.MonkeyPatch) -> None:
-    import deploy.daemon as daemon_mod
+    import deploy.daemon.args as args_mod
 
     built, served = [], []
     parser = add_serve_args(
-        argparse.ArgumentParser(), session_factory=lambda a: built.append(a) or FakeSession()
+        argparse.ArgumentParser(), session_factory=lambda c: built.append(c) or FakeSession()
     )
-    monkeypatch.setattr(
-        daemon_mod, "serve", lambda cfg, session: served.append((cfg, session)) or 0
-    )
+
+    def fake_serve(cfg, *, build, install_logging):
+        served.append((cfg, build()))
+        return 0
+
+    monkeypatch.setattr(args_mod, "serve", fake_serve)
     monkeypatch.delenv("IVS_DEPLOY_TOKEN", raising=False)
-    args = parser.parse_args(["--model", "m.onnx", "--port", "0"])
+    args = parser.parse_args(["--model", "m.onnx", "--port", "0", "--sim-seed", "4"])
     assert cmd_serve(args) == 0 and len(built) == 1 and served[0][0].port == 0
-    # a bad bind refuses before the session (model, robot) is built
+    cfg = built[0]
+    assert isinstance(cfg, SessionConfig) and (cfg.model, cfg.sim_seed) == ("m.onnx", 4)
+    assert dict(cfg.hardware)["arm"] is None  # the dVRK options travel as plain pairs
+    # a bad bind is a usage error: refused before the session (model, robot) is built
     args = parser.parse_args(["--model", "m.onnx", "--host", "0.0.0.0"])
-    with pytest.raises(DaemonConfigError):
-        cmd_serve(args)
+    assert cmd_serve(args) == 2
     assert len(built) == 1
-    # no injected factory and no deploy.session yet: a clear error
-    parser = add_serve_args(argparse.ArgumentParser())
-    monkeypatch.setattr(daemon_mod, "DEFAULT_SESSION_FACTORY", "deploy.no_such_module:build")
-    with pytest.raises(ImportError, match="no session implementation"):
-        cmd_serve(parser.parse_args(["--model", "m.onnx"]))

@@ -1,6 +1,5 @@
 """The daemon's session on the simulator backend, with toy ONNX ensembles."""
 
-import argparse
 import threading
 import time
 
@@ -8,23 +7,11 @@ import numpy as np
 from test_servo_onnx_policy import build_model, metadata
 
 from deploy.preprocess import PreprocessConfig
-from deploy.session import build_session
+from deploy.session import SessionConfig, build_session
 
 
 def _args(model, **over):
-    a = dict(
-        model=str(model),
-        ensemble_size=None,
-        threads=1,
-        omega=None,
-        kappa=None,
-        backend="sim",
-        instrument="A",
-        sim_seed=3,
-        realtime=False,
-    )
-    a.update(over)
-    return argparse.Namespace(**a)
+    return SessionConfig(**{"model": str(model), "sim_seed": 3, **over})
 
 
 def _model(tmp_path, bias):

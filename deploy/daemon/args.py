@@ -1,0 +1,168 @@
+"""``ivs-deploy serve``: the flags, the configs built from them, and the command.
+
+The only place that knows about flags: it builds a ``ServeConfig`` and a
+``deploy.session.SessionConfig`` and calls ``serve``. Exit codes: 0 clean stop (SIGTERM/SIGINT),
+1 runtime error (port taken, model refused, backend failed; one line on stderr, no traceback),
+2 usage error (argparse, or options that contradict each other).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import stat
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from deploy.dvrk import add_hardware_args
+from deploy.session import SessionConfig, build_session
+
+from .config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
+from .logs import configure_logging
+from .server import Session, serve
+
+log = logging.getLogger(__name__)
+
+#: ``SessionConfig -> session``: builds the loaded, connected session.
+SessionFactory = Callable[[SessionConfig], Session]
+PROG = "ivs-deploy serve"
+
+
+def add_serve_args(
+    parser: Any,
+    session_factory: SessionFactory | None = None,
+) -> argparse.ArgumentParser:
+    """Add ``ivs-deploy serve`` to a CLI.
+
+    ``parser`` is either the CLI's subparsers action (a ``serve`` subcommand is created) or an
+    ``ArgumentParser`` (the options are added to it). ``args.func`` is set to ``cmd_serve``,
+    which builds the session with ``session_factory(SessionConfig)`` (default:
+    ``deploy.session.build_session``) and runs ``serve``.
+    """
+    if isinstance(parser, argparse._SubParsersAction):
+        parser = parser.add_parser(
+            "serve",
+            help="run the robot-PC daemon (HTTP/JSON control API on 127.0.0.1)",
+            description="Bind the control API, load the model once, connect the backend, serve.",
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
+    else:
+        parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    m = parser.add_argument_group("model")
+    m.add_argument("--model", required=True, help="the exported ONNX ensemble")
+    m.add_argument(
+        "--ensemble-size", type=int, default=None, help="use the first K members (None: all)"
+    )
+    m.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    m.add_argument(
+        "--omega", type=float, default=None, help="termination threshold (None: the model's)"
+    )
+    m.add_argument(
+        "--kappa", type=int, default=None, help="members that must agree (None: the model's)"
+    )
+    b = parser.add_argument_group("backend")
+    b.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")
+    b.add_argument("--instrument", default="A", help="sim: profile name or TOML path")
+    b.add_argument("--sim-seed", type=int, default=0, help="sim: seed of the first scene")
+    before = {a.dest for a in parser._actions}
+    add_hardware_args(parser)
+    hardware = tuple(a.dest for a in parser._actions if a.dest not in before)
+    g = parser.add_argument_group("daemon")
+    g.add_argument("--host", default="127.0.0.1", help="bind address (off loopback: a token)")
+    g.add_argument("--port", type=int, default=8765, help="TCP port")
+    g.add_argument(
+        "--token-file",
+        default=None,
+        help=f"file holding the bearer token (else ${TOKEN_ENV}); required off loopback",
+    )
+    g.add_argument("--log-file", default=None, help="append JSON-lines logs here (else stderr)")
+    g.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="log threshold",
+    )
+    g.add_argument("--plain-logs", action="store_true", help="human-readable logs, not JSON")
+    parser.set_defaults(func=cmd_serve, session_factory=session_factory, _hardware_options=hardware)
+    return parser
+
+
+def read_token(token_file: str | None) -> str | None:
+    """The bearer token from ``token_file`` (else ``$IVS_DEPLOY_TOKEN``); a file others can
+    read is used but logged as a warning."""
+    if token_file:
+        path = Path(token_file)
+        try:
+            mode = path.stat().st_mode
+            token = path.read_text().strip()
+        except OSError as e:
+            raise DaemonConfigError(f"token file {token_file}: {e.strerror}") from e
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            log.warning(
+                "token file is readable by group/others: chmod 600 it",
+                extra={"fields": {"path": token_file, "mode": oct(stat.S_IMODE(mode))}},
+            )
+        if not token:
+            raise DaemonConfigError(f"token file {token_file} is empty")
+        return token
+    return os.environ.get(TOKEN_ENV) or None
+
+
+def serve_config_from_args(args: argparse.Namespace) -> ServeConfig:
+    """The ``ServeConfig`` for options added by ``add_serve_args``."""
+    return ServeConfig(
+        host=args.host,
+        port=args.port,
+        token=read_token(args.token_file),
+        log_file=args.log_file,
+        log_level=args.log_level,
+        log_json=not args.plain_logs,
+    )
+
+
+def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
+    """The ``SessionConfig`` for options added by ``add_serve_args``."""
+    hardware = getattr(args, "_hardware_options", ())
+    return SessionConfig(
+        model=args.model,
+        ensemble_size=args.ensemble_size,
+        threads=args.threads,
+        omega=args.omega,
+        kappa=args.kappa,
+        backend=args.backend,
+        instrument=args.instrument,
+        sim_seed=args.sim_seed,
+        hardware=tuple((name, getattr(args, name)) for name in hardware),
+    )
+
+
+def _fail(message: str, code: int) -> int:
+    print(f"{PROG}: {message}", file=sys.stderr)
+    return code
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """``ivs-deploy serve``: check the options, bind the port (a taken port fails here, before
+    the model loads), build the session while /health answers, serve until SIGTERM."""
+    try:
+        session_cfg = session_config_from_args(args)
+        log_cfg = ServeConfig(
+            host=args.host,
+            port=args.port,
+            log_file=args.log_file,
+            log_level=args.log_level,
+            log_json=not args.plain_logs,
+        )
+        configure_logging(log_cfg)
+        cfg = serve_config_from_args(args)  # reads the token (and warns about its mode)
+        check_bind(cfg)
+    except (ValueError, OSError) as e:  # DaemonConfigError is a ValueError
+        return _fail(str(e), 2)
+    factory: SessionFactory = getattr(args, "session_factory", None) or build_session
+    try:
+        return serve(cfg, build=lambda: factory(session_cfg), install_logging=False)
+    except Exception as e:  # the port, the model or the backend refused; the message says which
+        return _fail(str(e) or type(e).__name__, 1)
