@@ -110,6 +110,7 @@ class Handler(BaseHTTPRequestHandler):
         cfg = self.daemon.cfg
         self._t0 = time.perf_counter()
         self.command, self.path, self._sent = "", "", False
+        self.requestline, self.request_version = "", "HTTP/1.0"  # until a line is parsed
         super().setup()
         plain = self.rfile
         deadline = time.monotonic() + cfg.request_deadline_s
@@ -140,6 +141,8 @@ class Handler(BaseHTTPRequestHandler):
             return
         self._sent = True
         self.close_connection = True
+        if self.request_version == "HTTP/0.9":  # always answer with a status line and headers
+            self.request_version = "HTTP/1.0"
         data = (json.dumps(body, allow_nan=False, default=str) + "\n").encode()
         try:
             self.connection.settimeout(self.daemon.cfg.request_timeout_s)
@@ -180,6 +183,12 @@ class Handler(BaseHTTPRequestHandler):
         except OSError:  # the client went away while we read
             self.close_connection = True
             self.daemon.count_event("client_gone")
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()
+        if not ok and not self._sent:  # a blank request line: the stdlib closes silently
+            self._send(400, {"error": "empty request line"})
+        return ok
 
     def handle_expect_100(self) -> bool:
         return True  # never send an interim 100: the answer comes after the whole request

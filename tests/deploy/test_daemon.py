@@ -9,6 +9,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -22,6 +23,8 @@ import pytest
 
 from deploy.clock import WallClock
 from deploy.daemon import (
+    KIT_BLOCKS,
+    KIT_PEGS,
     Daemon,
     DaemonConfigError,
     JsonFormatter,
@@ -29,12 +32,13 @@ from deploy.daemon import (
     add_serve_args,
     cmd_serve,
     parse_body,
+    read_token,
     serve_config_from_args,
 )
 from deploy.interfaces import Frame, Pose
 from deploy.onnx_policy import vote
 from deploy.servo import ServoConfig, run_correction
-from deploy.session import SessionConfig
+from deploy.session import SessionConfig, SubtaskRefused
 
 TOKEN = "s3cret-token-0123456789"
 
@@ -480,3 +484,117 @@ def test_cmd_serve_builds_session_then_serves(monkeypatch: pytest.MonkeyPatch) -
     args = parser.parse_args(["--model", "m.onnx", "--host", "0.0.0.0"])
     assert cmd_serve(args) == 2
     assert len(built) == 1
+
+
+# --- hardening: kit ids, session refusals, bind before load, token mode, CLI convention --------
+
+
+def test_kit_ids_agree_with_the_simulator() -> None:
+    from sim2d.geometry import N_BLOCKS, N_PEGS
+
+    assert (KIT_PEGS, KIT_BLOCKS) == (N_PEGS, N_BLOCKS) == (12, 6)
+
+
+class RefusingSession(FakeSession):
+    """Holds a block: a pick is refused (409); a pick without block is never possible (422)."""
+
+    def check_subtask(self, *, kind: str, peg, block) -> None:
+        if kind == "pick" and block is None:
+            raise SubtaskRefused("on the simulator a pick needs the block id 'block'", 422)
+        if kind == "pick":
+            raise SubtaskRefused("the jaws hold block 2: place it before the next pick")
+
+
+def test_session_refusals_are_4xx_and_never_move() -> None:
+    d = Daemon(ServeConfig(port=0), RefusingSession()).start()
+    try:
+        status, body = request(d, "POST", "/subtask", {"kind": "pick", "block": 1})
+        assert status == 409 and "jaws hold block 2" in body["error"]
+        status, body = request(d, "POST", "/subtask", {"kind": "pick", "peg": 3})
+        assert status == 422 and "needs the block id" in body["error"]
+        assert d.session.calls == []  # type: ignore[union-attr]
+        assert request(d, "POST", "/subtask", {"kind": "place", "peg": 3})[0] == 202
+    finally:
+        d.close()
+
+
+def test_health_and_abort_answer_while_the_session_loads() -> None:
+    d = Daemon(ServeConfig(port=0)).start()  # bound and serving, no session yet
+    try:
+        status, body = request(d, "GET", "/health")
+        assert status == 200 and body["ready"] is False
+        assert request(d, "POST", "/abort", {}) == (200, {"aborted": False, "job": None})
+        status, body = request(d, "POST", "/trial", {"seed": 1})
+        assert status == 503 and "loading" in body["error"]
+        assert request(d, "GET", "/status")[1]["session"] is None
+        session = FakeSession()
+        d.attach(session)
+        assert request(d, "GET", "/health")[1]["ready"] is True
+        assert request(d, "POST", "/trial", {"seed": 1, "wait": True})[0] == 200
+        assert session.calls == [("trial", 1)]
+    finally:
+        d.close()
+
+
+def test_taken_port_fails_fast_with_one_line(assets_dir: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+        env.pop("IVS_DEPLOY_TOKEN", None)
+        t = time.monotonic()
+        proc = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "serve", "--port", str(port), "--model",
+             str(assets_dir / "regress_A_k4.onnx")],
+            capture_output=True, text=True, env=env, timeout=30,
+        )  # fmt: skip
+        elapsed = time.monotonic() - t
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in lines[0] and "in use" in lines[0]
+    assert elapsed < 1.5  # interpreter start + imports; the model is never loaded
+    assert "loaded" not in proc.stderr
+
+
+def test_model_refused_is_one_line_exit_1(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "serve", "--port", "0", "--model", str(tmp_path)],
+        capture_output=True, text=True, env=env, timeout=30,
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("ivs-deploy serve: ") and "is a directory" in last
+    assert "Traceback" not in proc.stderr
+
+
+def test_world_readable_token_file_warns(tmp_path: Path, caplog) -> None:
+    token_file = tmp_path / "token"
+    token_file.write_text(TOKEN)
+    token_file.chmod(0o644)
+    with caplog.at_level(logging.WARNING):
+        assert read_token(str(token_file)) == TOKEN
+    assert "readable by group/others" in caplog.text
+    caplog.clear()
+    token_file.chmod(0o600)
+    with caplog.at_level(logging.WARNING):
+        read_token(str(token_file))
+    assert "readable" not in caplog.text
+
+
+def test_serve_cli_convention(capsys) -> None:
+    ap = argparse.ArgumentParser(prog="ivs-deploy")
+    add_serve_args(ap.add_subparsers(dest="cmd", required=True))
+    with pytest.raises(SystemExit) as e:  # the id ranges are the kit's, not a flag
+        ap.parse_args(["serve", "--model", "m", "--n-pegs", "40"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit):
+        ap.parse_args(["serve", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 8765)" in text and "(default: 127.0.0.1)" in text
+    parser = add_serve_args(argparse.ArgumentParser())
+    for action in parser._actions:
+        if action.dest != "help":
+            assert action.help, f"--{action.dest} has no help"

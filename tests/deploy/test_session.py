@@ -4,10 +4,11 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from test_servo_onnx_policy import build_model, metadata
 
 from deploy.preprocess import PreprocessConfig
-from deploy.session import SessionConfig, build_session
+from deploy.session import SessionConfig, SubtaskRefused, build_session
 
 
 def _args(model, **over):
@@ -35,10 +36,23 @@ def test_pick_then_place_through_the_session(tmp_path):
     ev = threading.Event()
     r = s.run_subtask(kind="pick", peg=None, block=0, abort=ev)
     assert r["status"] == "done" and r["success"] and r["correction"]["status"] == "terminated"
+    with pytest.raises(SubtaskRefused, match="jaws hold block 0") as e:  # holding: no pick
+        s.check_subtask(kind="pick", peg=None, block=1)
+    assert e.value.status == 409
     r = s.run_subtask(kind="place", peg=6, block=None, abort=ev)
     assert r["success"]
     assert s.metrics()["counts"]["corrections"] == 2
     assert s.status()["backend"] == "sim"
+    s.close()
+
+
+def test_sim_pick_needs_a_block_id(tmp_path):
+    s = build_session(_args(_model(tmp_path, 5.0)))
+    with pytest.raises(SubtaskRefused, match="needs the block id") as e:
+        s.check_subtask(kind="pick", peg=3, block=None)
+    assert e.value.status == 422
+    with pytest.raises(SubtaskRefused, match="pick first"):
+        s.check_subtask(kind="place", peg=3, block=None)
     s.close()
 
 
