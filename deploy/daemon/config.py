@@ -30,7 +30,7 @@ class ServeConfig:
     request_timeout_s: float = 2.0  # longest wait for one read from (or write to) the client
     request_deadline_s: float = 5.0  # the whole request (line, headers, body) must arrive by then
     max_connections: int = 128  # connections handled at once; more get a quick 503
-    reserve_connections: int = 8  # beyond the cap: still answer /health and /abort on these
+    reserve_connections: int = 16  # beyond the cap: still answer /health and /abort on these
     backlog: int = 512  # listen queue (a burst waits here instead of in SYN retries)
     wait_timeout_s: float = 600.0  # longest a "wait": true request blocks
     shutdown_timeout_s: float = 5.0  # how long shutdown waits for an aborted job to return

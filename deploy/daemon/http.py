@@ -8,7 +8,8 @@ Properties a hostile client cannot break (tests/deploy/test_daemon_fuzz.py):
 - the whole request (line, headers, body) must arrive within ``request_deadline_s``; a client
   that trickles bytes is answered 408 or cut off, and cannot hold a thread longer than that;
 - at most ``max_connections`` requests are handled at once; beyond that ``reserve_connections``
-  more answer only ``GET /health`` and ``POST /abort``, and the rest get a quick 503 at once;
+  more answer only ``GET /health`` and ``POST /abort``; the rest wait at most ``SLOT_WAIT_S``
+  for a slot and then get a quick 503;
 - a client that goes away mid-request is counted (``client_gone`` in /metrics), not logged as a
   traceback.
 """
@@ -58,6 +59,9 @@ ROUTES = {
 ALL_METHODS = "GET, HEAD, POST"
 #: What a connection beyond the cap (on a reserve slot) may still ask.
 RESERVED = {("GET", "/health"), ("HEAD", "/health"), ("POST", "/abort")}
+#: With every slot and the reserve busy, the accept loop waits this long for a slot to free
+#: before answering 503 (bounds what a connection flood costs the loop per connection).
+SLOT_WAIT_S = 0.02
 
 
 class RequestTimeout(OSError):
@@ -342,6 +346,8 @@ class Server(ThreadingHTTPServer):
         elif self._has_reserve and self._reserve.acquire(blocking=False):
             release, handler = self._reserve.release, self._reserved_handler
             self.events("over_capacity_reserve")
+        elif self._slots.acquire(timeout=SLOT_WAIT_S):  # a burst of quick requests drains fast
+            release, handler = self._slots.release, self.RequestHandlerClass
         else:
             self._refuse(request)
             return
