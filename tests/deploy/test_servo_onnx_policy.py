@@ -228,7 +228,7 @@ def test_rejects_wrong_crop(tmp_path: Path) -> None:
     [
         ({"format": "other"}, "format is 'other'"),
         ({"format_version": 2}, "format_version 2 is not supported"),
-        ({"subtasks": ["pick", "drop"]}, "lack \\['place'\\]"),
+        ({"subtasks": ["pick", "drop"]}, "expected exactly \\['pick', 'place'\\]"),
         ({"input": {**metadata()["input"], "height": S + 2}}, "does not match the metadata"),
         ({"input": {**metadata()["input"], "layout": "NCHW"}}, "expected 'NHWC'"),
         ({"members": 3}, "has 4 members, metadata says 3"),
