@@ -132,7 +132,9 @@ def probe_daemon(tree: Path, requests: int, seed: int, burst: int, rounds: int) 
         t = time.monotonic()
         report = fuzz(port, seed=seed, n=requests, workers=8, trickles=4)
         fuzz_s = time.monotonic() - t
+        print(f"fuzz done in {fuzz_s:.0f} s: {report.summary()}", file=sys.stderr, flush=True)
         burst_result = burst_health(port, connections=burst, rounds=rounds)
+        print(f"burst done: {burst_result}", file=sys.stderr, flush=True)
         status, body = http_get(port, "/metrics")
         motions = json.loads(body)["session"]["motions"] if status == 200 else None
     finally:

@@ -446,15 +446,20 @@ def http_get(port: int, path: str, timeout: float = 5.0) -> tuple[int | None, by
     return status, body
 
 
-async def _fetch(port: int, path: str) -> int | None:
-    try:
+async def _fetch(port: int, path: str, timeout: float = 30.0) -> int | None:
+    """One GET on a fresh connection; None if it failed or took longer than ``timeout``."""
+
+    async def go() -> int | None:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         writer.write(f"GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n".encode())
         await writer.drain()
         raw = await reader.read()
         writer.close()
         return parse_reply(raw)[0]
-    except OSError:
+
+    try:
+        return await asyncio.wait_for(go(), timeout)
+    except (TimeoutError, OSError):
         return None
 
 
