@@ -194,9 +194,6 @@ class Handler(BaseHTTPRequestHandler):
             self._send(400, {"error": "empty request line"})
         return ok
 
-    def handle_expect_100(self) -> bool:
-        return True  # never send an interim 100: the answer comes after the whole request
-
     def _check_access(self) -> None:
         cfg = self.daemon.cfg
         if cfg.token:
