@@ -6,9 +6,9 @@ encoders) as ``encoder_xy`` / ``roll``, ``setpoint_cp`` as ``setpoint_xy``, and 
 The trial's scene is set up by hand: the backend says what to set up and the operator
 (`collect.operators.ConsoleRecorder`) starts recording with a key.
 
-The robot-frame mapping (board mm <-> PSM metres) and the crtk import are the deploy package's
-(`deploy.dvrk.DvrkConfig`, `PsmMapping`, `import_dvrk_modules`), so recorded demonstrations and
-the deployed servo share one frame convention. crtk, dvrk and PyKDL are imported only when
+The connection (crtk import, ral, psm) and the robot-frame mapping (board mm <-> PSM metres) are
+the deploy package's one dVRK connection (`deploy.dvrk_connection`), so recorded demonstrations
+and the deployed servo share one frame convention. crtk, dvrk and PyKDL are imported only when
 `DvrkBackend.connect` runs without injected modules (tests inject `deploy.fake_dvrk.FakeDvrk`).
 """
 
@@ -22,14 +22,16 @@ from typing import Any
 
 import numpy as np
 
-from collect.protocol import FLS_PEGS_MM, Scene, Trial
+from collect.protocol import Scene, Trial
+from deploy.clock import WallClock
+from deploy.dvrk_connection import DvrkConfig, DvrkConnection, crtk_value
+from deploy.interfaces import Camera, Clock, Pose
+from deploy.kit import PEGS_MM
 
 log = logging.getLogger(__name__)
 
 
-def _default_dvrk() -> Any:
-    from deploy.dvrk import DvrkConfig
-
+def _default_dvrk() -> DvrkConfig:
     return DvrkConfig(node_name="ivs_collect", home_on_connect=False)
 
 
@@ -39,14 +41,9 @@ class DvrkRecorderConfig:
 
     instrument: str = "dvrk-PSM1"  # instrument id written into every episode
     fps: float = 5.0
-    dvrk: Any = field(default_factory=_default_dvrk)  # deploy.dvrk.DvrkConfig: arm, frame mapping
+    dvrk: DvrkConfig = field(default_factory=_default_dvrk)  # arm, frame mapping
     jaw_open_above_rad: float = math.radians(20.0)  # jaw angle above which the jaws count as open
-    pegs_mm: tuple[tuple[float, float], ...] = tuple(map(tuple, FLS_PEGS_MM.tolist()))
-
-
-def _value(result: Any) -> Any:
-    """crtk 1.4 getters return (value, t) or (p, v, e, t); older forks the bare value."""
-    return result[0] if isinstance(result, (tuple, list)) else result
+    pegs_mm: tuple[tuple[float, float], ...] = tuple(map(tuple, PEGS_MM.tolist()))
 
 
 class DvrkBackend:
@@ -63,10 +60,12 @@ class DvrkBackend:
     name = "dvrk"
 
     def __init__(
-        self, cfg: DvrkRecorderConfig, camera: Any, modules: Any = None, clock: Any = None
-    ):
-        from deploy.clock import WallClock
-
+        self,
+        cfg: DvrkRecorderConfig,
+        camera: Camera,
+        modules: Any = None,
+        clock: Clock | None = None,
+    ) -> None:
         self.cfg = cfg
         self.instrument = cfg.instrument
         self.camera = camera
@@ -74,33 +73,22 @@ class DvrkBackend:
         self.clock = clock or WallClock()
         self.psm: Any = None
         self.ral: Any = None
-        self._map: Any = None
+        self._link: DvrkConnection | None = None
 
     def connect(self) -> None:
         """Connect to the console and check the arm answers. Does not enable, home or move it."""
-        from deploy.dvrk import DvrkError, PsmMapping, import_dvrk_modules
-
-        mods = self._modules if self._modules is not None else import_dvrk_modules()
-        d = self.cfg.dvrk
-        self._map = PsmMapping(d, mods.PyKDL)
-        self.ral = mods.crtk.ral(d.node_name)
-        self.psm = mods.dvrk.psm(self.ral, d.arm)
-        spin = getattr(self.ral, "spin", None)
-        if callable(spin):
-            spin()
-        try:
-            self.ral.check_connections(d.timeout_s)
-        except Exception as e:
-            raise DvrkError(f"{d.arm}: no connection to the dVRK console: {e}") from e
+        self._link = DvrkConnection(self.cfg.dvrk, self._modules)
+        self._link.connect()
+        self.ral, self.psm = self._link.ral, self._link.psm
         pose = self._pose(self.psm.measured_cp())
         log.info(
-            "recording from %s at (%.1f, %.1f) mm, roll %.2f", d.arm, pose.x, pose.y, pose.roll
-        )
+            "recording from %s at (%.1f, %.1f) mm, roll %.2f",
+            self.cfg.dvrk.arm, pose.x, pose.y, pose.roll,
+        )  # fmt: skip
 
     def disconnect(self) -> None:
-        shutdown = getattr(self.ral, "shutdown", None)
-        if callable(shutdown):
-            shutdown()
+        if self._link is not None:
+            self._link.disconnect()
         self.psm = None
 
     def __enter__(self) -> DvrkBackend:
@@ -110,8 +98,9 @@ class DvrkBackend:
     def __exit__(self, *exc: object) -> None:
         self.disconnect()
 
-    def _pose(self, result: Any) -> Any:
-        return self._map.from_psm(_value(result))[0]
+    def _pose(self, result: Any) -> Pose:
+        assert self._link is not None, "connect() first"
+        return self._link.pose(result)[0]
 
     # -- Backend protocol --
 
@@ -166,7 +155,7 @@ class DvrkBackend:
         f = self.camera.read()
         enc = self._pose(self.psm.measured_cp())
         sp = self._pose(self.psm.setpoint_cp())
-        jaw = float(np.asarray(_value(self.psm.jaw.measured_js())).reshape(-1)[0])
+        jaw = float(np.asarray(crtk_value(self.psm.jaw.measured_js())).reshape(-1)[0])
         return {
             "rgb": f.rgb,
             "encoder_xy": (enc.x, enc.y),

@@ -1,4 +1,4 @@
-"""The paper's demonstration protocol, driven by the tool (BRIEF section 3).
+"""The paper's demonstration protocol, driven by the tool (docs/CONTRACTS.md).
 
 For each of the 12 target pegs x {pick, place} x ``reps`` repetitions the backend sets the scene
 (neighbouring pegs carry randomly placed blocks; for place the block is in the jaws) and puts the
@@ -25,22 +25,9 @@ import numpy as np
 
 from collect.schema import SUBTASKS
 from collect.store import DemoWriter
+from deploy.kit import N_PEGS
 
 log = logging.getLogger(__name__)
-
-N_PEGS = 12
-
-FLS_PEGS_MM = np.array(
-    [
-        (12.5, 13.75), (12.5, 31.5), (12.5, 49.25), (41.7, 13.75), (41.7, 31.5), (41.7, 49.25),
-        (76.05, 5.95), (59.2, 20.55), (92.9, 20.55), (59.2, 42.45), (92.9, 42.45), (76.05, 57.05),
-    ]
-)  # fmt: skip
-"""Peg centres of the FLS board in the robot (board) frame, mm, ids as in docs/CONTRACTS.md.
-
-Used where no simulator is installed (the dVRK recorder); the simulator's own table
-(``sim2d.PEGS_MM``) is checked against this one in the tests.
-"""
 
 
 @dataclass(frozen=True)

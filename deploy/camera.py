@@ -5,7 +5,11 @@
 - ``RosImageCamera``: a ``sensor_msgs/Image`` topic through rclpy (ROS 2) or rospy (ROS 1),
   imported only when connected; the Zivid and most lab cameras publish one;
 - ``PlaybackCamera``: the fake, playing back frames from a list, an array or a callable (for
-  example one episode of a demo store, ``frames_from_demo_store``).
+  example one episode of a demo store, ``collect.playback.frames_from_demo_store``).
+
+``open_camera(spec, cfg, clock)`` is the one factory: every tool names a camera by one
+``KIND:SOURCE`` spec (``opencv:0``, ``opencv:/dev/video2``, ``opencv:rtsp://host/stream``,
+``ros:/camera/image_raw``, ``fake``); see docs/CLI.md.
 
 Every frame carries a timestamp on the loop's clock (``Clock``; ``time.monotonic`` by default)
 taken when the frame reached us, and an increasing ``seq``; a frame that did not change has the
@@ -23,6 +27,7 @@ import json
 import logging
 import math
 import threading
+import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,10 +97,6 @@ def load_camera_config(path: str | Path) -> CameraConfig:
     if p.suffix == ".json":
         d = json.loads(text)
     else:
-        try:
-            import tomllib
-        except ImportError:  # Python 3.10
-            tomllib = importlib.import_module("tomli")
         d = tomllib.loads(text)
     return CameraConfig.from_dict(d, where=str(p))
 
@@ -455,13 +456,56 @@ class PlaybackCamera(_CameraBase):
         return Frame(rgb, t, i + 1)
 
 
-def frames_from_demo_store(path: str | Path, episode: int) -> np.ndarray:
-    """The RGB frames of one recorded episode, for ``PlaybackCamera`` (needs ``ivs[collect]``)."""
-    try:
-        store = importlib.import_module("collect.store")
-    except ImportError as e:
-        raise ImportError(
-            "reading a demo store needs the collect package: pip install 'ivs[collect]'"
-        ) from e
-    reader = store.DemoReader(path)
-    return np.asarray(reader.episode(episode).data["rgb"])
+CAMERA_KINDS = ("opencv", "ros", "fake")
+CAMERA_SPEC_HELP = (
+    "camera as KIND:SOURCE: opencv:<device index|file|URL>, ros:<sensor_msgs/Image topic>, "
+    "or fake (grey frames, for dry runs)"
+)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Which camera to open: ``kind`` in ``CAMERA_KINDS`` and its ``source``."""
+
+    kind: str  # "opencv" | "ros" | "fake"
+    source: str = ""  # opencv: device index, file or URL; ros: topic; fake: "WxH" or ""
+
+    @classmethod
+    def parse(cls, text: str) -> CameraSpec:
+        """``"opencv:0"`` -> CameraSpec("opencv", "0"); raises ValueError naming the problem."""
+        kind, _, source = str(text).partition(":")
+        kind = kind.strip().lower()
+        if kind not in CAMERA_KINDS:
+            raise ValueError(f"camera {text!r}: kind must be one of {list(CAMERA_KINDS)}")
+        if kind in ("opencv", "ros") and not source:
+            example = "opencv:0" if kind == "opencv" else "ros:/camera/image_raw"
+            raise ValueError(f"camera {text!r}: {kind} needs a source, e.g. {example}")
+        if kind == "ros" and not source.startswith("/"):
+            raise ValueError(f"camera {text!r}: a ROS topic starts with '/'")
+        return cls(kind, source)
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.source}" if self.source else self.kind
+
+
+def _fake_frames(source: str) -> Callable[[int], np.ndarray]:
+    w, h = 640, 480
+    if source:
+        try:
+            w, h = (int(v) for v in source.lower().split("x"))
+        except ValueError as e:
+            raise ValueError(f"camera fake:{source}: size must be WIDTHxHEIGHT") from e
+    frame = np.full((h, w, 3), 96, dtype=np.uint8)
+    return lambda i: frame
+
+
+def open_camera(
+    spec: str | CameraSpec, cfg: CameraConfig = CameraConfig(), clock: Clock | None = None
+) -> OpenCVCamera | RosImageCamera | PlaybackCamera:
+    """Build (not connect) the camera a ``KIND:SOURCE`` spec names; use it as a context manager."""
+    s = spec if isinstance(spec, CameraSpec) else CameraSpec.parse(spec)
+    if s.kind == "opencv":
+        return OpenCVCamera(int(s.source) if s.source.isdigit() else s.source, cfg, clock)
+    if s.kind == "ros":
+        return RosImageCamera(s.source, cfg, clock)
+    return PlaybackCamera(_fake_frames(s.source), cfg, clock)

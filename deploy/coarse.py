@@ -15,29 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .interfaces import Clock, Pose, Robot
-
-# Geometry the planner needs (FLS block), mm. Duplicated from the simulator on purpose: deploy
-# does not import sim2d, and on the real robot these come from the kit's drawings.
-GRASP_RADIUS_MM = 5.05  # grasp points: on each wall, 5 mm from the block centre
-N_WALLS = 3
-# The 12 pegs in the board frame: 0..5 the left 2x3 grid, 6..11 the right hexagon. On the dVRK
-# the board frame is registered to the robot base frame (docs/DEPLOY.md).
-PEGS_MM = np.array(
-    [
-        (12.5, 13.75),
-        (12.5, 31.5),
-        (12.5, 49.25),
-        (41.7, 13.75),
-        (41.7, 31.5),
-        (41.7, 49.25),
-        (76.05, 5.95),
-        (59.2, 20.55),
-        (92.9, 20.55),
-        (59.2, 42.45),
-        (92.9, 42.45),
-        (76.05, 57.05),
-    ]
-)
+from .kit import GRASP_RADIUS_MM, N_WALLS, PEGS_MM  # noqa: F401  (PEGS_MM: re-exported)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,6 @@
-"""The dVRK as a ``deploy.interfaces.Robot``, through the crtk / dvrk Python API (BRIEF section 6).
+"""The dVRK as a ``deploy.interfaces.Robot``, through the crtk / dvrk Python API.
+
+The connection itself (crtk import, ral, psm, frame mapping) is ``deploy.dvrk_connection``.
 
 crtk, dvrk and PyKDL are imported only when ``DvrkRobot.connect()`` runs without injected
 modules; if they are missing the error says what to install. Tests inject
@@ -35,7 +37,6 @@ ROS 2 forks the bare value.
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import math
 import threading
@@ -43,164 +44,27 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from deploy.interfaces import Pose
+from deploy.camera import CAMERA_SPEC_HELP, CameraConfig, load_camera_config, open_camera
+from deploy.dvrk_connection import (  # noqa: F401  (re-exported: the adapter's public names)
+    INSTALL_HINT,
+    DvrkConfig,
+    DvrkConnection,
+    DvrkError,
+    DvrkUnavailableError,
+    PsmMapping,
+    _wrap_angle,
+    crtk_value,
+    dvrk_config_from_dict,
+    import_dvrk_modules,
+    load_dvrk_config,
+)
+from deploy.interfaces import Camera, Clock, Pose
 
 log = logging.getLogger(__name__)
-
-INSTALL_HINT = (
-    "install the dVRK Python stack and source its workspace before starting ivs-deploy: "
-    "crtk_python_client (module 'crtk'), dvrk_python (module 'dvrk') and PyKDL "
-    "(apt: python3-pykdl / ros-<distro>-python-orocos-kdl), built with catkin (ROS 1) or colcon "
-    "(ROS 2); see https://dvrk.readthedocs.io"
-)
-
-
-class DvrkUnavailableError(ImportError):
-    """crtk, dvrk or PyKDL cannot be imported."""
-
-
-class DvrkError(RuntimeError):
-    """The arm did not connect, enable or home."""
-
-
-@dataclass(frozen=True)
-class DvrkConfig:
-    """How to reach the PSM and how the board's robot frame maps onto it."""
-
-    arm: str = "PSM1"  # dVRK arm name
-    node_name: str = "ivs_deploy"  # ROS node name for crtk.ral
-    timeout_s: float = 10.0  # for check_connections, enable and home
-    home_on_connect: bool = True  # call psm.home() after enable
-    # robot frame (mm) <-> PSM base frame (m)
-    origin_m: tuple[float, float] = (0.0, 0.0)  # PSM (x, y) of the board origin
-    axes: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 0.0), (0.0, 1.0))
-    tool_rpy0: tuple[float, float, float] = (math.pi, 0.0, 0.0)  # tool orientation at roll 0
-    roll_offset_rad: float = 0.0  # added to roll before mapping
-    z_travel_m: float = -0.100  # PSM z while travelling (tool raised)
-    z_grasp_m: float = -0.115  # PSM z to grasp / release (tool lowered)
-    # safety limits at the actuator boundary (robot frame)
-    x_limits_mm: tuple[float, float] = (-10.0, 111.4)  # board 101.4 mm plus margin
-    y_limits_mm: tuple[float, float] = (-10.0, 73.0)  # board 63.0 mm plus margin
-    roll_limits_rad: tuple[float, float] = (-math.pi, math.pi)
-    max_move_mm: float = 150.0  # longest single move_to
-    # how moves are sent
-    small_move_mm: float = 3.0  # moves up to this are interpolated with servo_cp
-    servo_hz: float = 200.0  # servo_cp rate of the interpolator
-    default_speed_mm_s: float = 10.0  # interpolation speed when move_to gets none
-    max_speed_mm_s: float = 30.0  # interpolation speed cap
-    roll_speed_rad_s: float = 1.0  # interpolation speed of roll
-    jaw_open_rad: float = math.radians(65.0)  # jaw opening to grasp (BRIEF section 4: ~65 deg)
-
-    def __post_init__(self) -> None:
-        a = np.asarray(self.axes, dtype=float)
-        if a.shape != (2, 2) or not np.allclose(a @ a.T, np.eye(2), atol=1e-6):
-            raise ValueError(f"DvrkConfig.axes must be an orthonormal 2x2 matrix, got {self.axes}")
-        for name in ("x_limits_mm", "y_limits_mm", "roll_limits_rad"):
-            lo, hi = getattr(self, name)
-            if not lo < hi:
-                raise ValueError(f"DvrkConfig.{name} must be (low, high) with low < high")
-        for name in (
-            "timeout_s",
-            "max_move_mm",
-            "small_move_mm",
-            "servo_hz",
-            "default_speed_mm_s",
-            "max_speed_mm_s",
-            "roll_speed_rad_s",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"DvrkConfig.{name} must be positive, got {v!r}")
-
-
-def _tupled(value: Any) -> Any:
-    return tuple(_tupled(v) for v in value) if isinstance(value, list) else value
-
-
-def dvrk_config_from_dict(d: dict[str, Any], where: str = "dvrk config") -> DvrkConfig:
-    """A ``DvrkConfig`` from a dict (e.g. parsed TOML); errors name ``where`` and the field."""
-    names = {f.name for f in fields(DvrkConfig)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(names)}")
-    try:
-        return DvrkConfig(**{k: _tupled(v) for k, v in d.items()})
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: {e}") from e
-
-
-def load_dvrk_config(path: str | Path) -> DvrkConfig:
-    """Read a ``DvrkConfig`` from a TOML file (fields as in the dataclass)."""
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        tomllib = importlib.import_module("tomli")
-    p = Path(path)
-    try:
-        d = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{p}: not valid TOML ({e})") from e
-    return dvrk_config_from_dict(d, where=str(p))
-
-
-def import_dvrk_modules() -> SimpleNamespace:
-    """Import crtk, dvrk and PyKDL, or raise ``DvrkUnavailableError`` saying what to install."""
-    mods: dict[str, Any] = {}
-    missing: list[str] = []
-    for name in ("crtk", "dvrk", "PyKDL"):
-        try:
-            mods[name] = importlib.import_module(name)
-        except ImportError:
-            missing.append(name)
-    if missing:
-        raise DvrkUnavailableError(
-            f"the dVRK backend cannot import {', '.join(missing)}: {INSTALL_HINT}"
-        )
-    return SimpleNamespace(**mods)
-
-
-def _value(result: Any) -> Any:
-    """The value of a crtk getter: crtk 1.4 returns (value, t) (or (p, v, e, t) for joint
-    states); older forks return the bare value (or [p, v, e])."""
-    if isinstance(result, (tuple, list)):
-        return result[0]
-    return result
-
-
-def _wrap_angle(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
-class PsmMapping:
-    """Robot frame (x mm, y mm, roll rad) + height (m) <-> PSM Cartesian frame (PyKDL)."""
-
-    def __init__(self, cfg: DvrkConfig, kdl: Any) -> None:
-        self.kdl = kdl
-        self.origin = np.asarray(cfg.origin_m, dtype=float)
-        self.axes = np.asarray(cfg.axes, dtype=float)
-        self.sign = 1.0 if np.linalg.det(self.axes) > 0 else -1.0
-        self.roll_offset = cfg.roll_offset_rad
-        self.m0 = kdl.Rotation.RPY(*cfg.tool_rpy0)
-        self.m0_inv = self.m0.Inverse()
-
-    def to_psm(self, x_mm: float, y_mm: float, roll: float, z_m: float) -> Any:
-        p = self.origin + 1e-3 * (self.axes @ np.array([x_mm, y_mm]))
-        rot = self.kdl.Rotation.RotZ(self.sign * (roll + self.roll_offset)) * self.m0
-        return self.kdl.Frame(rot, self.kdl.Vector(float(p[0]), float(p[1]), float(z_m)))
-
-    def from_psm(self, frame: Any) -> tuple[Pose, float]:
-        """(pose in the robot frame, PSM z in m)."""
-        p = np.array([frame.p[0], frame.p[1]], dtype=float)
-        xy = 1e3 * (self.axes.T @ (p - self.origin))
-        r = frame.M * self.m0_inv
-        theta = math.atan2(r[1, 0], r[0, 0])
-        roll = _wrap_angle(self.sign * theta - self.roll_offset)
-        return Pose(float(xy[0]), float(xy[1]), roll), float(frame.p[2])
 
 
 class _ServoInterpolator:
@@ -307,6 +171,7 @@ class DvrkRobot:
         self._modules = modules
         self._threaded = threaded
         self._time = time_fn
+        self._link: DvrkConnection | None = None
         self.ral: Any = None
         self.psm: Any = None
         self._map: PsmMapping | None = None
@@ -322,20 +187,10 @@ class DvrkRobot:
     def connect(self) -> None:
         """Create the ral and psm, check connections, enable and home. Does not move the tool."""
         cfg = self.cfg
-        mods = self._modules if self._modules is not None else import_dvrk_modules()
-        self._map = PsmMapping(cfg, mods.PyKDL)
-        self.ral = mods.crtk.ral(cfg.node_name)
-        self.psm = mods.dvrk.psm(self.ral, cfg.arm)
-        spin = getattr(self.ral, "spin", None)
-        if callable(spin):
-            spin()
-        try:
-            self.ral.check_connections(cfg.timeout_s)
-        except Exception as e:
-            raise DvrkError(
-                f"{cfg.arm}: no connection to the dVRK console within {cfg.timeout_s} s "
-                f"(is the console running, and ROS sourced?): {e}"
-            ) from e
+        link = DvrkConnection(cfg, self._modules)
+        link.connect()
+        self._link, self.ral, self.psm, self._map = link, link.ral, link.psm, link.mapping
+        mods = link.modules
         if not self.psm.enable(cfg.timeout_s):
             raise DvrkError(
                 f"{cfg.arm}: could not enable within {cfg.timeout_s} s (power, e-stop?)"
@@ -368,9 +223,7 @@ class DvrkRobot:
             if self._interp is not None:
                 self._interp.close()
                 self._interp = None
-            shutdown = getattr(self.ral, "shutdown", None)
-            if callable(shutdown):
-                shutdown()
+            self._link.disconnect()
             self.psm = None
             log.info("dVRK %s disconnected", self.cfg.arm)
 
@@ -441,7 +294,7 @@ class DvrkRobot:
             return
         if self._interp is not None:
             self._interp.cancel()
-        frame = _value(self.psm.setpoint_cp())
+        frame = crtk_value(self.psm.setpoint_cp())
         self.psm.servo_cp(frame)
         self._move_handle = None
 
@@ -461,7 +314,7 @@ class DvrkRobot:
     def encoder_pose(self) -> Pose:
         self._ready()
         assert self._map is not None
-        return self._map.from_psm(_value(self.psm.measured_cp()))[0]
+        return self._map.from_psm(crtk_value(self.psm.measured_cp()))[0]
 
     def jaw_open(self) -> bool:
         return self._jaw_is_open
@@ -473,7 +326,7 @@ class DvrkRobot:
     def joint_positions(self) -> np.ndarray:
         """Measured joint positions (rad / m) from ``measured_js``, either convention."""
         self._ready()
-        return np.asarray(_value(self.psm.measured_js()), dtype=float)
+        return np.asarray(crtk_value(self.psm.measured_js()), dtype=float)
 
     def servo_step(self, now: float | None = None) -> bool:
         """Advance the interpolator by hand (``threaded=False``); True while still moving."""
@@ -491,7 +344,7 @@ class DvrkRobot:
     def _setpoint(self) -> tuple[Pose, float]:
         if self.psm is None or self._map is None:
             raise RuntimeError("DvrkRobot is not connected; call connect() first")
-        return self._map.from_psm(_value(self.psm.setpoint_cp()))
+        return self._map.from_psm(crtk_value(self.psm.setpoint_cp()))
 
     def _send_servo(self, state: np.ndarray) -> None:
         assert self._map is not None
@@ -514,38 +367,60 @@ class DvrkRobot:
         return Pose(float(x), float(y), float(roll))
 
 
-# --- the hardware backend for the CLI -------------------------------------------------------
+# --- the hardware backend: config in, robot + camera out ----------------------------------
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """The dVRK backend: which arm (and its frame map) and which camera."""
+
+    dvrk_config: Path | None = None  # TOML with DvrkConfig fields; None: the defaults
+    arm: str | None = None  # overrides the config's arm (PSM1 by default)
+    camera: str = "opencv:0"  # KIND:SOURCE, see deploy.camera.open_camera
+    camera_config: Path | None = None  # TOML/JSON with the camera's world->pixel affine
+
+
+def build_hardware(cfg: HardwareConfig, clock: Clock | None = None) -> tuple[DvrkRobot, Camera]:
+    """Build (not connect) the dVRK robot and its camera."""
+    dcfg = load_dvrk_config(cfg.dvrk_config) if cfg.dvrk_config else DvrkConfig()
+    if cfg.arm:
+        dcfg = dvrk_config_from_dict(
+            {**{f.name: getattr(dcfg, f.name) for f in fields(dcfg)}, "arm": cfg.arm}
+        )
+    cam_cfg = load_camera_config(cfg.camera_config) if cfg.camera_config else CameraConfig()
+    return DvrkRobot(dcfg), open_camera(cfg.camera, cam_cfg, clock)
 
 
 def add_hardware_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Options for ``--backend dvrk``: the arm and its camera (for ``ivs-deploy serve``)."""
     g = parser.add_argument_group("dVRK backend")
-    g.add_argument("--dvrk-config", default=None, help="TOML with DvrkConfig fields (frame map)")
-    g.add_argument("--arm", default=None, help="dVRK arm name (overrides the config; PSM1)")
-    g.add_argument("--camera", choices=["opencv", "ros"], default="opencv", help="camera kind")
-    g.add_argument("--camera-source", default="0", help="OpenCV device index, file or URL")
-    g.add_argument("--camera-topic", default=None, help="sensor_msgs/Image topic (--camera ros)")
-    g.add_argument("--camera-config", default=None, help="TOML/JSON with the world->pixel affine")
+    g.add_argument(
+        "--dvrk-config", default=None, help="TOML with DvrkConfig fields (frame map; default: none)"
+    )
+    g.add_argument("--arm", default=None, help="dVRK arm name, overrides the config (PSM1)")
+    g.add_argument(
+        "--camera", default="opencv:0", help=CAMERA_SPEC_HELP + " (default: %(default)s)"
+    )
+    g.add_argument(
+        "--camera-config",
+        default=None,
+        help="TOML/JSON with the world->pixel affine (default: none)",
+    )
     return parser
 
 
-def hardware_from_args(args: argparse.Namespace, clock: Any = None) -> tuple[DvrkRobot, Any]:
-    """Build (not connect) the dVRK robot and its camera from ``add_hardware_args`` options."""
-    from deploy.camera import CameraConfig, OpenCVCamera, RosImageCamera, load_camera_config
+def hardware_config_from_args(args: argparse.Namespace) -> HardwareConfig:
+    """The ``HardwareConfig`` for ``add_hardware_args`` options (the CLI side of the line)."""
+    return HardwareConfig(
+        dvrk_config=Path(args.dvrk_config) if args.dvrk_config else None,
+        arm=args.arm,
+        camera=args.camera,
+        camera_config=Path(args.camera_config) if args.camera_config else None,
+    )
 
-    cfg = load_dvrk_config(args.dvrk_config) if args.dvrk_config else DvrkConfig()
-    if args.arm:
-        cfg = dvrk_config_from_dict(
-            {**{f.name: getattr(cfg, f.name) for f in fields(cfg)}, "arm": args.arm}
-        )
-    cam_cfg = load_camera_config(args.camera_config) if args.camera_config else CameraConfig()
-    if args.camera == "ros":
-        if not args.camera_topic:
-            raise ValueError("--camera ros needs --camera-topic")
-        camera: Any = RosImageCamera(args.camera_topic, cam_cfg, clock)
-    else:
-        src: int | str = (
-            int(args.camera_source) if args.camera_source.isdigit() else args.camera_source
-        )
-        camera = OpenCVCamera(src, cam_cfg, clock)
-    return DvrkRobot(cfg), camera
+
+def hardware_from_args(
+    args: argparse.Namespace, clock: Clock | None = None
+) -> tuple[DvrkRobot, Camera]:
+    """``build_hardware`` for parsed ``add_hardware_args`` options (kept for ``deploy.session``)."""
+    return build_hardware(hardware_config_from_args(args), clock)

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from collect.dvrk_backend import DvrkRecorderConfig
-from collect.protocol import FLS_PEGS_MM, ProtocolConfig
+from collect.protocol import ProtocolConfig
 from collect.record import TeleopConfig, record_teleop
 from collect.store import DemoReader, check_store
+from deploy.kit import PEGS_MM as FLS_PEGS_MM
 
 fake_dvrk = pytest.importorskip("deploy.fake_dvrk")
 from deploy.camera import CameraConfig, PlaybackCamera  # noqa: E402

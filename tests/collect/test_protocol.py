@@ -12,15 +12,11 @@ import pytest
 
 from collect.cli import main
 from collect.operators import ScriptedKeys, TerminalKeys
-from collect.protocol import FLS_PEGS_MM, ProtocolConfig, pending, progress_text, trial_seed
+from collect.protocol import ProtocolConfig, pending, progress_text, trial_seed
 from collect.record import SimRecordConfig, TeleopConfig, record_sim, record_teleop
 from collect.store import DemoReader, check_store
 
 sim2d = pytest.importorskip("sim2d")
-
-
-def test_peg_table_matches_the_simulator() -> None:
-    np.testing.assert_allclose(FLS_PEGS_MM, sim2d.PEGS_MM)
 
 
 def test_trials_are_rep_major_and_resume_from_counts() -> None:
@@ -138,7 +134,7 @@ def test_terminal_keys_read_a_pty() -> None:
 
 def test_cli_sim(tmp_path: Path, capsys) -> None:
     out = tmp_path / "demos"
-    args = ["sim", "--out", str(out), "--reps", "1", "--pegs", "9", "--no-progress", "--json"]
+    args = ["sim", "--out", str(out), "--reps", "1", "--pegs", "9", "--no-progress", "--json", "-"]
     assert main(args) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["episodes"] == 2 and s["frames"]["pick"] > 0 and s["frames"]["place"] > 0

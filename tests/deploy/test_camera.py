@@ -283,3 +283,20 @@ def test_ros_camera_callback_and_read() -> None:
     # a frame arriving while read() waits is returned at once
     threading.Timer(0.01, cam.on_image, args=(msg(rgb, "rgb8"),)).start()
     assert cam.read().seq == 2
+
+
+def test_one_camera_spec_opens_every_kind() -> None:
+    from deploy.camera import CameraSpec, OpenCVCamera, RosImageCamera, open_camera
+
+    assert CameraSpec.parse("opencv:0") == CameraSpec("opencv", "0")
+    assert str(CameraSpec.parse("ros:/camera/image_raw")) == "ros:/camera/image_raw"
+    cam = open_camera("opencv:rtsp://host/stream")
+    assert isinstance(cam, OpenCVCamera) and cam.source == "rtsp://host/stream"
+    assert isinstance(open_camera("opencv:2"), OpenCVCamera) and open_camera("opencv:2").source == 2
+    assert isinstance(open_camera("ros:/zivid/image"), RosImageCamera)
+    with open_camera("fake:32x24") as fake:
+        assert fake.read().rgb.shape == (24, 32, 3)
+    for bad, why in [("usb:0", "kind must be"), ("ros:topic", "starts with '/'"),
+                     ("opencv", "needs a source"), ("fake:big", "WIDTHxHEIGHT")]:  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            open_camera(bad)

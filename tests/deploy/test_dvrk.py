@@ -376,16 +376,19 @@ def test_load_dvrk_config(tmp_path) -> None:
         load_dvrk_config(p)
 
 
-def test_hardware_from_args(tmp_path) -> None:
+def test_hardware_from_args_uses_the_one_camera_spec(tmp_path) -> None:
     import argparse
 
-    from deploy.camera import OpenCVCamera, RosImageCamera
-    from deploy.dvrk import add_hardware_args, hardware_from_args
+    from deploy.camera import OpenCVCamera, PlaybackCamera, RosImageCamera
+    from deploy.dvrk import HardwareConfig, add_hardware_args, build_hardware, hardware_from_args
 
     parser = add_hardware_args(argparse.ArgumentParser())
     robot, cam = hardware_from_args(parser.parse_args(["--arm", "PSM3"]))
     assert robot.cfg.arm == "PSM3" and isinstance(cam, OpenCVCamera) and cam.source == 0
-    args = parser.parse_args(["--camera", "ros", "--camera-topic", "/zivid/color/image_color"])
+    args = parser.parse_args(["--camera", "ros:/zivid/color/image_color"])
     assert isinstance(hardware_from_args(args)[1], RosImageCamera)
-    with pytest.raises(ValueError, match="--camera-topic"):
-        hardware_from_args(parser.parse_args(["--camera", "ros"]))
+    assert isinstance(build_hardware(HardwareConfig(camera="fake"))[1], PlaybackCamera)
+    with pytest.raises(ValueError, match="ros needs a source"):
+        build_hardware(HardwareConfig(camera="ros"))
+    with pytest.raises(ValueError, match="kind must be one of"):
+        build_hardware(HardwareConfig(camera="usb:0"))
