@@ -1,28 +1,35 @@
-"""``ivs-collect``: inspect, verify and record demo stores.
+"""``ivs-collect``: record, inspect, verify and look at demo stores.
 
-Subcommands::
+  ivs-collect info STORE [--json PATH]   episodes per subtask and peg, frames, size on disk
+  ivs-collect verify STORE [--quick]     check every invariant; exit 1 naming the problem
+  ivs-collect view STORE [--episode I] --out sheet.png|anim.gif   an episode's frames, drawn on
+  ivs-collect bench [--source sim]       compression and write speed on full-size frames
+  ivs-collect sim --out STORE ...        the whole protocol with the scripted supervisor
+  ivs-collect teleop --backend sim|dvrk --out STORE ...   interactive recording
+  ivs-collect fiducial --out CAL.npz     sim: calibration motion with the tracked tip (for CAL)
 
-    ivs-collect info STORE [--json]       episodes per subtask and peg, frames, size on disk
-    ivs-collect verify STORE [--quick]    check every invariant; exit 1 naming the problem
-    ivs-collect bench [--source sim]      compression and write speed on full-size frames
-    ivs-collect sim --out STORE ...       the whole protocol with the scripted supervisor
-    ivs-collect teleop --backend sim|dvrk --out STORE ...   interactive recording
+Options follow the convention of all four tools (docs/CLI.md).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from collect.lock import read_holder
-from collect.operators import TerminalError
-from collect.schema import SUBTASKS, StoreError
+from collect.schema import SUBTASKS
 from collect.store import DemoReader, check_store, store_size_bytes
+from deploy import cli_common as cc
+from deploy.camera import CAMERA_SPEC_HELP
+
+if TYPE_CHECKING:
+    from collect.protocol import ProtocolConfig
+
+PROG = "ivs-collect"
 
 log = logging.getLogger(__name__)
 
@@ -97,11 +104,13 @@ def format_summary(s: dict[str, Any]) -> str:
 
 def cmd_info(a: argparse.Namespace) -> int:
     s = store_summary(a.store)
-    print(json.dumps(s, indent=2) if a.json else format_summary(s))
+    cc.emit(s, a.json, lambda: format_summary(s))
     return 0
 
 
 def cmd_verify(a: argparse.Namespace) -> int:
+    if not a.quick and not a.no_progress:
+        print(f"verifying {a.store} (decoding every frame) ...", file=sys.stderr, flush=True)
     report = check_store(a.store, deep=not a.quick)
     for w in report.warnings:
         print(f"warning: {w}")
@@ -114,40 +123,66 @@ def cmd_verify(a: argparse.Namespace) -> int:
             f" ({kind} checked)"
         )
         return 0
-    print(f"FAILED: {report.path}: {len(report.errors)} problem(s)", file=sys.stderr)
+    print(f"{PROG}: error: {report.path}: {len(report.errors)} problem(s)", file=sys.stderr)
     return 1
+
+
+def cmd_view(a: argparse.Namespace) -> int:
+    from collect.view import ViewConfig, render_episode
+
+    r = render_episode(
+        ViewConfig(
+            store=Path(a.store), out=a.out, episode=a.episode, columns=a.columns,
+            max_frames=a.max_frames, tile_px=a.tile_px, crop_mm=a.crop_mm,
+        )
+    )  # fmt: skip
+    cc.emit(r, a.json, f"{r['title']}\nwrote {r['out']} ({r['drawn']} frames drawn)")
+    return 0
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
     from collect.bench import format_bench, run_bench
 
     result = run_bench(a.source, a.frames, a.episodes, a.frames_per_episode, a.seed)
-    print(json.dumps(result, indent=2) if a.json else format_bench(result))
+    cc.emit(result, a.json, lambda: format_bench(result))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ivs-collect", description="Record and inspect IVS demos.")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = cc.parser(PROG, __doc__)
+    sub = cc.subparsers(p)
 
     s = sub.add_parser("info", help="summarise a demo store")
-    s.add_argument("store")
-    s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("store", help="demo store directory")
+    cc.add_json(s, "the summary")
     s.set_defaults(func=cmd_info)
 
     s = sub.add_parser("verify", help="check every invariant of a demo store")
-    s.add_argument("store")
+    s.add_argument("store", help="demo store directory")
     s.add_argument("--quick", action="store_true", help="metadata only; skip decoding the data")
+    cc.add_no_progress(s)
     s.set_defaults(func=cmd_verify)
 
+    s = sub.add_parser("view", help="draw one episode: contact sheet (PNG) or animation (GIF)")
+    s.add_argument("store", help="demo store directory")
+    s.add_argument("--episode", type=int, default=0, help="episode index (negative: from the end)")
+    s.add_argument("--out", type=Path, required=True, help="picture to write (.png or .gif)")
+    s.add_argument("--columns", type=int, default=6, help="contact sheet: frames per row")
+    s.add_argument("--max-frames", type=int, default=24, help="frames drawn, spread evenly")
+    s.add_argument("--tile-px", type=int, default=240, help="width of one frame in px")
+    s.add_argument(
+        "--crop-mm", type=float, default=15.0, help="mm shown each side of the target (0: all)"
+    )
+    cc.add_json(s, "what was drawn")
+    s.set_defaults(func=cmd_view)
+
     s = sub.add_parser("bench", help="measure compression and write speed")
-    s.add_argument("--source", choices=("synthetic", "sim"), default="synthetic")
+    s.add_argument("--source", choices=("synthetic", "sim"), default="synthetic", help="frames")
     s.add_argument("--frames", type=int, default=24, help="distinct frames to generate")
-    s.add_argument("--episodes", type=int, default=10)
-    s.add_argument("--frames-per-episode", type=int, default=12)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--episodes", type=int, default=10, help="episodes to write")
+    s.add_argument("--frames-per-episode", type=int, default=12, help="frames per episode")
+    s.add_argument("--seed", type=int, default=0, help="seed of the generated frames")
+    cc.add_json(s, "the measurements")
     s.set_defaults(func=cmd_bench)
 
     for add in _RECORDING_PARSERS:
@@ -155,24 +190,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _protocol_args(s: argparse.ArgumentParser) -> None:
+def _protocol_args(s: argparse.ArgumentParser, instrument_help: str) -> None:
     s.add_argument("--out", required=True, help="demo store to create or resume")
-    s.add_argument("--instrument", default="A", help="profile name (A, B, C) or TOML path")
+    s.add_argument("--instrument", default=None, help=instrument_help)
     s.add_argument("--reps", type=int, default=15, help="demonstrations per peg and subtask")
     s.add_argument("--seed", type=int, default=0, help="base seed of the scenes")
     s.add_argument("--pegs", default="0-11", help="target pegs, e.g. 0-11 or 0,3,7")
-    s.add_argument("--subtasks", default="pick,place")
+    s.add_argument("--subtasks", default="pick,place", help="subtasks to record, comma-separated")
+    s.add_argument(
+        "--allow-mixed", action="store_true",
+        help="resume a store recorded with another instrument (a policy fitted on the mix learns "
+        "neither)",
+    )  # fmt: skip
 
 
 def _pegs(text: str) -> tuple[int, ...]:
     out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += range(int(lo), int(hi or lo) + 1)
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            out += range(int(lo), int(hi or lo) + 1)
+    except ValueError:
+        raise cc.UsageError(f"--pegs {text!r}: expected ids like 0-11 or 0,3,7") from None
     return tuple(out)
 
 
-def _protocol(a: argparse.Namespace) -> Any:
+def _protocol(a: argparse.Namespace) -> ProtocolConfig:
     from collect.protocol import ProtocolConfig
 
     return ProtocolConfig(
@@ -184,16 +227,20 @@ def cmd_sim(a: argparse.Namespace) -> int:
     from collect.record import SimRecordConfig, record_sim
 
     cfg = SimRecordConfig(
-        out=Path(a.out), instrument=a.instrument, protocol=_protocol(a), durable=a.durable,
-        progress=not a.no_progress,
+        out=Path(a.out), instrument=a.instrument or "A", protocol=_protocol(a),
+        durable=a.durable, progress=not a.no_progress, allow_mixed=a.allow_mixed,
     )  # fmt: skip
     summary = record_sim(cfg)
-    if a.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(summary.pop("progress"))
-        print(json.dumps(summary, indent=2))
+    cc.emit(summary, a.json, lambda: _session_table(summary))
     return 0 if summary["session"]["complete"] else 1
+
+
+def _session_table(summary: dict[str, Any]) -> str:
+    """A recording session's summary as a table (the JSON has every field)."""
+    rows = [(k, v) for k, v in summary.items() if k not in ("progress", "session")]
+    rows += [(f"session {k}", v) for k, v in summary.get("session", {}).items()]
+    text = cc.table([(k, v) for k, v in rows if not isinstance(v, (dict, list)) or k == "frames"])
+    return (summary.get("progress", "") + "\n" + text).strip()
 
 
 def cmd_teleop(a: argparse.Namespace) -> int:
@@ -204,47 +251,58 @@ def cmd_teleop(a: argparse.Namespace) -> int:
         import dataclasses
 
         from collect.dvrk_backend import DvrkRecorderConfig, _default_dvrk
+        from deploy.dvrk import load_dvrk_config
 
+        if not a.instrument:
+            raise cc.UsageError("--backend dvrk needs --instrument NAME (its label in the store)")
+        d = _default_dvrk()
+        if a.dvrk_config:
+            d = dataclasses.replace(load_dvrk_config(a.dvrk_config), node_name=d.node_name,
+                                    home_on_connect=False)  # fmt: skip
         dvrk = DvrkRecorderConfig(
-            instrument=a.instrument, dvrk=dataclasses.replace(_default_dvrk(), arm=a.arm)
+            instrument=a.instrument, dvrk=dataclasses.replace(d, arm=a.arm or d.arm)
         )
     cfg = TeleopConfig(
-        out=Path(a.out), backend=a.backend, instrument=a.instrument, protocol=_protocol(a),
+        out=Path(a.out), backend=a.backend, instrument=a.instrument or "A", protocol=_protocol(a),
         user=a.user, step_mm=a.step, view_png=Path(a.view) if a.view else None, dvrk=dvrk,
         camera=a.camera, camera_config=Path(a.camera_config) if a.camera_config else None,
+        allow_mixed=a.allow_mixed,
     )  # fmt: skip
-    try:
-        summary = record_teleop(cfg)
-    except RuntimeError as e:  # the dVRK or camera would not connect: say so, no traceback
-        if type(e).__name__ in ("DvrkError", "CameraError"):
-            print(f"error: {e}", file=sys.stderr)
-            return 1
-        raise
-    print(json.dumps(summary, indent=2))
+    summary = record_teleop(cfg)
+    cc.emit(summary, a.json, lambda: _session_table(summary))
     return 0
 
 
 def _add_sim(sub: Any) -> None:
     s = sub.add_parser("sim", help="the whole protocol on the simulator, scripted supervisor")
-    _protocol_args(s)
+    _protocol_args(s, "profile name (A, B, C, ideal) or TOML path (A when not given)")
     s.add_argument("--durable", action="store_true", help="fsync every commit")
-    s.add_argument("--no-progress", action="store_true", help="no progress bar")
-    s.add_argument("--json", action="store_true", help="only the JSON summary on stdout")
+    cc.add_no_progress(s)
+    cc.add_json(s, "the session summary")
     s.set_defaults(func=cmd_sim)
 
 
 def _add_teleop(sub: Any) -> None:
     s = sub.add_parser("teleop", help="interactive recording (keyboard on sim, console on dVRK)")
-    s.add_argument("--backend", choices=("sim", "dvrk"), default="sim")
-    _protocol_args(s)
+    s.add_argument("--backend", choices=("sim", "dvrk"), default="sim", help="robot + camera")
+    _protocol_args(
+        s, "sim: profile name or TOML path (A when not given); dvrk: the instrument's label "
+        "in the store (required)",
+    )  # fmt: skip
     s.add_argument("--user", default=None, help="operator name stored with each demo")
     s.add_argument("--step", type=float, default=0.5, help="sim: mm per key press")
     s.add_argument(
         "--view", default="ivs-view.png", help="sim: PNG with the newest frame ('' none)"
     )
-    s.add_argument("--arm", default="PSM1", help="dvrk: arm name")
-    s.add_argument("--camera", default="opencv:0", help="dvrk: opencv:<device|url> or ros:<topic>")
+    s.add_argument("--arm", default=None, help="dvrk: arm name, overrides --dvrk-config (PSM1)")
+    s.add_argument(
+        "--dvrk-config", default=None,
+        help="dvrk: TOML with DvrkConfig fields, the board<->PSM frame map (docs/DEPLOY.md); "
+        "without it the identity map is used",
+    )  # fmt: skip
+    s.add_argument("--camera", default="opencv:0", help="dvrk: " + CAMERA_SPEC_HELP)
     s.add_argument("--camera-config", default=None, help="dvrk: TOML/JSON with the affine")
+    cc.add_json(s, "the session summary")
     s.set_defaults(func=cmd_teleop)
 
 
@@ -257,7 +315,9 @@ def cmd_fiducial(a: argparse.Namespace) -> int:
     import numpy as np
 
     err = np.linalg.norm(data["tip"] - data["cmd"][:, :2], axis=1)
-    print(f"wrote {a.out}: {cfg.samples} samples, tip error vs command mean {err.mean():.2f} mm")
+    r = {"out": str(a.out), "samples": cfg.samples, "tip_error_mean_mm": float(err.mean())}
+    cc.emit(r, a.json, f"wrote {a.out}: {cfg.samples} samples, tip error vs command mean "
+            f"{err.mean():.2f} mm")  # fmt: skip
     return 0
 
 
@@ -265,9 +325,10 @@ def _add_fiducial(sub: Any) -> None:
     s = sub.add_parser("fiducial", help="sim: calibration motion with tracked tip (for CAL)")
     s.add_argument("--instrument", default="A", help="profile name or TOML path")
     s.add_argument("--samples", type=int, default=1800, help="waypoints (the paper: ~1800)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the calibration motion")
     s.add_argument("--out", required=True, help=".npz file to write")
-    s.add_argument("--no-progress", action="store_true")
+    cc.add_no_progress(s)
+    cc.add_json(s, "the summary")
     s.set_defaults(func=cmd_fiducial)
 
 
@@ -276,22 +337,7 @@ _RECORDING_PARSERS: list[Callable[[Any], None]] = [_add_sim, _add_teleop, _add_f
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ivs-collect`` console script."""
-    args = build_parser().parse_args(argv)
-    level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args))
-    except (
-        StoreError,
-        TerminalError,
-        ImportError,
-        ValueError,
-    ) as e:  # ImportError: a missing backend
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    return cc.run(PROG, build_parser, argv)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,10 @@ from collect.protocol import (
     progress_text,
     run_protocol,
 )
+from collect.schema import StoreError
 from collect.store import DemoWriter, store_size_bytes
+from deploy.camera import CameraConfig, load_camera_config, open_camera
+from deploy.interfaces import Camera
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +56,7 @@ class SimRecordConfig:
     stage: Any = None  # collect.sim_backend.SimStageConfig; None = defaults
     durable: bool = False  # fsync each commit (a simulated dataset can be regenerated)
     progress: bool = True  # show a progress bar
+    allow_mixed: bool = False  # resume a store recorded with another instrument
 
 
 @dataclass(frozen=True)
@@ -68,9 +72,10 @@ class TeleopConfig:
     view_png: Path | None = Path("ivs-view.png")  # sim: the newest frame, for any image viewer
     durable: bool = True  # human demonstrations are precious: fsync every commit
     dvrk: Any = None  # collect.dvrk_backend.DvrkRecorderConfig; None = defaults
-    camera: str = "opencv:0"  # dvrk: "opencv:<device|url>" or "ros:<topic>"
+    camera: str = "opencv:0"  # dvrk: KIND:SOURCE, see deploy.camera.open_camera
     camera_config: Path | None = None  # dvrk: TOML/JSON with the camera's world->pixel affine
     realtime: bool = True  # sim: pace the simulation to the wall clock (tests turn it off)
+    allow_mixed: bool = False  # resume a store recorded with another instrument
 
 
 @dataclass
@@ -103,6 +108,7 @@ def record_sim(cfg: SimRecordConfig) -> dict[str, Any]:
         world, cfg.stage or SimStageConfig(), instrument=_instrument_name(cfg.instrument),
         fps=cfg.protocol.fps,
     )  # fmt: skip
+    check_instrument(cfg.out, backend.instrument, cfg.allow_mixed)
     operator = ScriptedSupervisor(cfg.supervisor)
     stats = _Stats()
     t0 = time.monotonic()
@@ -125,6 +131,25 @@ def record_sim(cfg: SimRecordConfig) -> dict[str, Any]:
     summary["progress"] = progress_text(counts, cfg.protocol)
     log.info("collection: %s", {k: v for k, v in summary.items() if k != "progress"})
     return summary
+
+
+def check_instrument(store: Path, instrument: str, allow_mixed: bool = False) -> None:
+    """Refuse to resume a store whose episodes were recorded with another instrument: a policy
+    fitted on a mix learns neither instrument's errors (pass ``allow_mixed`` to do it anyway)."""
+    if allow_mixed or not Path(store).exists():
+        return
+    from collect.store import DemoReader
+
+    try:
+        recorded = set(DemoReader(store).meta.get("instrument", []))
+    except StoreError:
+        return  # not a store yet (or damaged): DemoWriter.open decides
+    others = sorted(recorded - {instrument})
+    if others:
+        raise ValueError(
+            f"{store} holds demonstrations of instrument {', '.join(others)}, not {instrument!r}: "
+            "record into another store, or pass --allow-mixed to mix them"
+        )
 
 
 def _instrument_name(instrument: str) -> str:
@@ -196,6 +221,7 @@ def record_teleop(
             operator = ConsoleRecorder(keys, user=cfg.user, out=out)
         else:
             raise ValueError(f"unknown backend {cfg.backend!r} (sim or dvrk)")
+        check_instrument(cfg.out, backend.instrument, cfg.allow_mixed)
         with DemoWriter.open(cfg.out, attrs=backend.store_attrs(), durable=cfg.durable) as w:
 
             def started(trial: Trial, scene: Scene) -> None:
@@ -209,14 +235,7 @@ def record_teleop(
     return _summary(cfg.out, result, time.monotonic() - t0)
 
 
-def _open_camera(cfg: TeleopConfig) -> Any:
-    """The dVRK recorder's camera from ``cfg.camera`` ("opencv:0", "ros:/topic")."""
-    from deploy.camera import CameraConfig, OpenCVCamera, RosImageCamera, load_camera_config
-
+def _open_camera(cfg: TeleopConfig) -> Camera:
+    """The dVRK recorder's camera from its ``KIND:SOURCE`` spec (``deploy.camera.open_camera``)."""
     ccfg = load_camera_config(cfg.camera_config) if cfg.camera_config else CameraConfig()
-    kind, _, where = cfg.camera.partition(":")
-    if kind == "opencv":
-        return OpenCVCamera(int(where) if where.isdigit() else where, ccfg)
-    if kind == "ros":
-        return RosImageCamera(where, ccfg)
-    raise ValueError(f"camera must be 'opencv:<device>' or 'ros:<topic>', got {cfg.camera!r}")
+    return open_camera(cfg.camera, ccfg)

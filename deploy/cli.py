@@ -1,39 +1,40 @@
-"""``ivs-deploy``: evaluate policies in the simulator and serve the robot-PC daemon.
+"""``ivs-deploy``: evaluate policies in the simulator, replay a trial, serve the robot-PC daemon.
 
-ivs-deploy eval --policy uncal --instrument A --trials 50 --seed 0 --json out.json
-ivs-deploy eval --policy ivs --model ivs.onnx --instrument B --trials 30 --seed 7000
-ivs-deploy serve --backend sim|dvrk --model ivs.onnx
+  ivs-deploy eval --policy uncal --instrument A --trials 50 --seed 70000 --json out.json
+  ivs-deploy eval --policy ivs --model MODEL.onnx --trials 30 --seed 60000 --plot eval.png
+  ivs-deploy replay --policy ivs --model MODEL.onnx --seed 60003 --out trial.mp4
+  ivs-deploy plot out/uncal_A.json out/ivs_A.json --out success.png
+  ivs-deploy serve --backend sim|dvrk --model MODEL.onnx
+
+Options follow the convention of all four tools (docs/CLI.md).
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
+import json
 import sys
 from pathlib import Path
 
-from .eval import EvalConfig, evaluate, write_json
+from . import cli_common as cc
+from .daemon import add_serve_args
+from .eval import EvalConfig, evaluate
+from .stats import format_rate
+
+PROG = "ivs-deploy"
 
 
-def _print_table(s: dict) -> None:
+def format_summary(s: dict) -> str:
+    """The human table of an eval summary."""
     rows = [
         ("policy", s["policy"]),
         ("instrument", s["instrument"]),
-        ("trials", s["trials"]),
-        (
-            "pick success",
-            f"{100 * s['pick_success_rate']:.1f} % ({s['picks_succeeded']}/{s['picks_attempted']})",
-        ),
-        (
-            "place success",
-            f"{100 * s['place_success_rate']:.1f} % "
-            f"({s['places_succeeded']}/{s['places_attempted']})",
-        ),
-        (
-            "transfer success",
-            f"{100 * s['transfer_success_rate']:.1f} % "
-            f"({s['transfers_succeeded']}/{s['transfers_attempted']})",
-        ),
+        ("trials", f"{s['trials']} (seeds {s['seed']}..{s['seed'] + s['trials'] - 1})"),
+    ]
+    for kind in ("pick", "place", "transfer"):
+        k, n = s[f"{kind}s_succeeded"], s[f"{kind}s_attempted"]
+        rows.append((f"{kind} success", format_rate(k, n)))
+    rows += [
         ("mean transfer time", f"{s['mean_transfer_time_s']:.2f} s"),
         ("sim / wall time", f"{s['sim_time_s']:.0f} s / {s['wall_time_s']:.1f} s"),
     ]
@@ -57,76 +58,145 @@ def _print_table(s: dict) -> None:
             )
     if "update_hz_max" in s:
         rows.append(("update_hz_max", f"{s['update_hz_max']:.1f} Hz"))
-    w = max(len(r[0]) for r in rows)
-    for k, v in rows:
-        print(f"{k:<{w}}  {v}")
+    model = s.get("provenance", {}).get("model")
+    if model:
+        rows.append(
+            (
+                "model",
+                f"{model['path']} ({model['digest'][:19]}), k {model['k']}, "
+                f"omega {model['omega']:.2f}, kappa {model['kappa']}",
+            )
+        )
+    failed = s.get("failed_seeds")
+    if failed is not None:
+        shown = ", ".join(map(str, failed[:12])) + (" ..." if len(failed) > 12 else "")
+        rows.append(("seeds with a failure", f"{len(failed)}: {shown}" if failed else "none"))
+    return cc.table(rows)
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    extra = {}
-    if args.omega is not None:
-        extra["omega"] = args.omega
-    if args.kappa is not None:
-        extra["kappa"] = args.kappa
-    cfg = EvalConfig(
-        policy=args.policy,
-        instrument=args.instrument,
-        trials=args.trials,
-        seed=args.seed,
-        workers=args.workers,
-        model=args.model,
-        ensemble_size=args.ensemble_size,
-        calibration=args.calibration,
+def _eval_config(a: argparse.Namespace) -> EvalConfig:
+    extra = {k: v for k, v in (("omega", a.omega), ("kappa", a.kappa)) if v is not None}
+    if a.policy == "ivs" and not a.model:
+        raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
+    if a.policy == "cal" and not a.calibration:
+        raise cc.UsageError("--policy cal needs --calibration CAL.onnx")
+    for name in ("model", "calibration"):
+        path = getattr(a, name)
+        if path and not Path(path).is_file():
+            raise FileNotFoundError(f"--{name} {path}: no such file")
+    return EvalConfig(
+        policy=a.policy,
+        instrument=a.instrument,
+        trials=getattr(a, "trials", 1),
+        seed=a.seed,
+        workers=getattr(a, "workers", 1),
+        model=a.model,
+        ensemble_size=a.ensemble_size,
+        calibration=a.calibration,
         extra=extra,
     )
-    if cfg.policy == "ivs" and not cfg.model:
-        print("ivs-deploy: --policy ivs needs --model MODEL.onnx", file=sys.stderr)
-        return 2
-    if cfg.policy == "cal" and not cfg.calibration:
-        print("ivs-deploy: --policy cal needs --calibration CAL.onnx", file=sys.stderr)
-        return 2
-    summary, _ = evaluate(cfg, progress=not args.quiet)
-    _print_table(summary)
-    if args.json:
-        write_json(summary, args.json)
-        print(f"wrote {args.json}")
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    if a.trials < 1:
+        raise cc.UsageError(f"--trials must be >= 1, got {a.trials}")
+    cfg = _eval_config(a)
+    summary, _ = evaluate(cfg, progress=not a.no_progress)
+    cc.emit(summary, a.json, lambda: format_summary(summary))
+    if a.plot:
+        from .plots import plot_eval
+
+        print(f"wrote {plot_eval([summary], a.plot)}", file=sys.stderr)
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+def cmd_replay(a: argparse.Namespace) -> int:
+    from .replay import ReplayConfig, replay
+
+    cfg = ReplayConfig(
+        out=a.out,
+        seed=a.seed,
+        eval=_eval_config(a),
+        period_s=a.period,
+        max_frames=a.max_frames,
+        frame_png=a.frame,
+        width=a.width,
     )
-    ap = argparse.ArgumentParser(
-        prog="ivs-deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    r = replay(cfg)
+    row = r["row"]
+    text = cc.table(
+        [
+            ("seed", row["seed"]),
+            ("transfers", f"{row['transfers_ok']}/{row['transfers_attempted']}"),
+            ("failures", ", ".join(row["failures"]) or "none"),
+            ("sim time", f"{row['sim_time_s']:.1f} s"),
+            ("video", f"{r['out']} ({r['frames']} frames)"),
+        ]
     )
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    cc.emit(r, a.json, text)
+    return 0
+
+
+def cmd_plot(a: argparse.Namespace) -> int:
+    from .plots import plot_eval
+
+    summaries = []
+    for path in a.results:
+        try:
+            summaries.append(json.loads(Path(path).read_text()))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not an eval JSON ({e})") from e
+    print(plot_eval(summaries, a.out, a.title))
+    return 0
+
+
+def _policy_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", choices=["uncal", "ivs", "cal"], default="uncal", help="policy")
+    p.add_argument("--instrument", default="A", help="profile name (A, B, C, ideal) or TOML path")
+    p.add_argument("--model", default=None, help="ONNX ensemble for --policy ivs")
+    p.add_argument("--ensemble-size", type=int, default=None, help="use the first K members")
+    p.add_argument("--omega", type=float, default=None, help="termination threshold override")
+    p.add_argument("--kappa", type=int, default=None, help="members that must agree override")
+    p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = cc.parser(PROG, __doc__)
+    sub = cc.subparsers(ap)
     e = sub.add_parser("eval", help="run N peg-transfer trials in the simulator")
-    e.add_argument("--policy", choices=["uncal", "ivs", "cal"], default="uncal")
-    e.add_argument("--instrument", default="A", help="profile name (A, B, C, ideal) or TOML path")
-    e.add_argument("--trials", type=int, default=10)
+    _policy_args(e)
+    e.add_argument("--trials", type=int, default=10, help="number of trials")
     e.add_argument("--seed", type=int, default=0, help="trial i uses seed + i")
     e.add_argument("--workers", type=int, default=0, help="processes (0 = all cores)")
-    e.add_argument("--model", default=None, help="ONNX ensemble for --policy ivs")
-    e.add_argument("--ensemble-size", type=int, default=None, help="use the first K members")
-    e.add_argument("--omega", type=float, default=None, help="termination threshold override")
-    e.add_argument("--kappa", type=int, default=None, help="members that must agree override")
-    e.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
-    e.add_argument("--json", type=Path, default=None, help="write the summary here")
-    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--plot", type=Path, default=None, help="also draw the rates here (PNG)")
+    cc.add_json(e, "the summary, provenance and per-trial rows")
+    cc.add_no_progress(e)
     e.set_defaults(func=cmd_eval)
-    try:
-        from .daemon import add_serve_args
-    except ImportError:  # pragma: no cover - daemon missing from a partial install
-        add_serve_args = None
-    if add_serve_args is not None:
-        add_serve_args(sub)
-    args = ap.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, ImportError) as err:
-        print(f"ivs-deploy: {err}", file=sys.stderr)
-        return 2
+
+    r = sub.add_parser("replay", help="re-run one eval trial and render it as a video")
+    _policy_args(r)
+    r.add_argument("--seed", type=int, default=0, help="the trial's seed (eval's per-trial row)")
+    r.add_argument("--out", type=Path, required=True, help="video to write (.mp4, .gif or .png)")
+    r.add_argument("--frame", type=Path, default=None, help="also write one frame as PNG")
+    r.add_argument("--period", type=float, default=0.25, help="simulated s between frames")
+    r.add_argument("--max-frames", type=int, default=None, help="keep the first N frames")
+    r.add_argument("--width", type=int, default=416, help="video width in px")
+    cc.add_json(r, "the trial's row")
+    r.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("plot", help="draw the rates of one or more eval JSON files")
+    p.add_argument("results", nargs="+", help="JSON files written by `ivs-deploy eval --json`")
+    p.add_argument("--out", type=Path, required=True, help="PNG to write")
+    p.add_argument("--title", default=None, help="plot title")
+    p.set_defaults(func=cmd_plot)
+
+    add_serve_args(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ivs-deploy`` console script."""
+    return cc.run(PROG, build_parser, argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import hashlib
 import logging
 import multiprocessing as mp
 import os
@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from .coarse import CoarseConfig, CoarsePolicy
+from .interfaces import Clock
 from .sim_backend import SimSession
+from .stats import rate_with_interval
 from .trial import TrialResult, run_trial, summarize
 
 log = logging.getLogger(__name__)
@@ -53,9 +55,18 @@ def _compensator(cfg: EvalConfig, session: SimSession):
     return None
 
 
-def run_one_trial(cfg: EvalConfig, seed: int) -> tuple[TrialResult, list[dict]]:
-    """One trial in a fresh world. Returns the trial and the tip-error probes."""
-    session = SimSession.make(cfg.instrument, seed, render=cfg.policy == "ivs")
+def run_one_trial(
+    cfg: EvalConfig,
+    seed: int,
+    wrap_clock: Callable[[SimSession], Clock] | None = None,
+) -> tuple[TrialResult, list[dict]]:
+    """One trial in a fresh world. Returns the trial and the tip-error probes.
+
+    ``wrap_clock(session)`` replaces the session's clock before anything uses it (``replay``
+    records the camera through ``deploy.trial_video.FrameGrabClock``); the trial is the same."""
+    session = SimSession.make(cfg.instrument, seed, render=cfg.policy == "ivs" or bool(wrap_clock))
+    if wrap_clock is not None:
+        session.clock = wrap_clock(session)
     coarse = CoarsePolicy(session.robot, session.clock, cfg.coarse, _compensator(cfg, session))
     inner = _make_corrector(cfg, session)
     probes: list[dict] = []
@@ -82,9 +93,16 @@ def _worker(args: tuple[EvalConfig, int]) -> tuple[TrialResult, list[dict]]:
     return run_one_trial(cfg, seed)
 
 
+def _init_worker(level: int) -> None:
+    """Workers log at the parent's level (a spawned process starts unconfigured)."""
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)
+
+
 def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialResult]]:
     """Run ``cfg.trials`` trials (in parallel) and summarise them."""
     t0 = time.perf_counter()
+    prov = provenance(cfg)  # also refuses a missing profile or model before any trial runs
     seeds = [cfg.seed + i for i in range(cfg.trials)]
     workers = cfg.workers or min(os.cpu_count() or 1, cfg.trials)
     results: list[tuple[TrialResult, list[dict]]] = []
@@ -100,7 +118,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
                 bar.update()
     else:
         ctx = mp.get_context("spawn" if cfg.policy == "ivs" else "fork")
-        with ctx.Pool(workers) as pool:
+        level = logging.getLogger().getEffectiveLevel()
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(level,)) as pool:
             for r in pool.imap(_worker, [(cfg, s) for s in seeds]):
                 results.append(r)
                 if bar:
@@ -115,7 +134,105 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
     if probes:
         summary["tip_error"] = tip_error_stats(probes)
     summary.update(correction_stats(trials))
+    summary["intervals"] = rate_intervals(summary)
+    summary["trial_rows"] = [trial_row(t) for t in trials]
+    summary["failed_seeds"] = [r["seed"] for r in summary["trial_rows"] if r["failures"]]
+    summary["provenance"] = prov
     return summary, trials
+
+
+def rate_intervals(summary: dict) -> dict:
+    """95 % Wilson intervals of the pick, place and transfer rates."""
+    return {
+        kind: rate_with_interval(summary[f"{kind}s_succeeded"], summary[f"{kind}s_attempted"])
+        for kind in ("pick", "place", "transfer")
+    }
+
+
+def trial_row(t: TrialResult) -> dict:
+    """One trial as a row: seed, transfers ok / attempted, and what went wrong (in order)."""
+    failures = []
+    for tr in t.transfers:
+        for sub in tr.subtasks:
+            status = (sub.correction or {}).get("status")
+            if not sub.success:
+                why = f" ({status})" if status and status != "done" else ""
+                failures.append(f"{sub.kind} {tr.src_peg}->{tr.dst_peg}{why}")
+    return {
+        "seed": t.seed,
+        "transfers_ok": sum(tr.success for tr in t.transfers),
+        "transfers_attempted": len(t.transfers),
+        "sim_time_s": round(t.sim_time_s, 2),
+        "failures": failures,
+    }
+
+
+def file_digest(path: str | Path) -> str:
+    """``sha256:<hex>`` of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def _profile_path(instrument: str) -> Path:
+    from sim2d.profile import PROFILE_DIR  # the sim backend is the only one eval runs on
+
+    shipped = PROFILE_DIR / f"{instrument}.toml"
+    is_name = "/" not in instrument and not instrument.endswith(".toml")
+    return shipped if is_name and shipped.exists() else Path(instrument)
+
+
+def provenance(cfg: EvalConfig) -> dict:
+    """What produced this result: code, profile, model and its query parameters, seeds."""
+    from sim2d.profile import load_profile
+
+    from .cli_common import version_string
+
+    load_profile(cfg.instrument)  # raises naming the profile when it does not exist or is bad
+    profile = _profile_path(cfg.instrument)
+    out: dict = {
+        "code_version": version_string("ivs"),
+        "policy": cfg.policy,
+        "profile": {"name": Path(cfg.instrument).stem, "path": str(profile)},
+        "seeds": [cfg.seed, cfg.seed + cfg.trials - 1] if cfg.trials else [],
+        "perception": _perception(),
+    }
+    if profile.exists():
+        out["profile"]["digest"] = file_digest(profile)
+    if cfg.policy == "ivs" and cfg.model:
+        from .onnx_policy import OnnxEnsemble
+
+        pol = OnnxEnsemble(
+            cfg.model,
+            members=cfg.ensemble_size,
+            omega=cfg.extra.get("omega"),
+            kappa=cfg.extra.get("kappa"),
+            warmup=0,
+        )
+        out["model"] = {
+            "path": str(cfg.model),
+            "digest": file_digest(cfg.model),
+            "k": pol.members,
+            "omega": pol.omega,
+            "kappa": pol.kappa,
+        }
+    if cfg.policy == "cal" and cfg.calibration:
+        out["calibration"] = {"path": str(cfg.calibration), "digest": file_digest(cfg.calibration)}
+    return out
+
+
+def _perception() -> dict:
+    """How the coarse planner perceives the scene in the simulator (noisy RGBD localisation)."""
+    from sim2d.world import SimConfig
+
+    c = SimConfig()
+    return {
+        "mode": "sim-rgbd",
+        "sigma_mm": c.perception_sigma_mm,
+        "yaw_sigma_deg": c.perception_yaw_sigma_deg,
+    }
 
 
 def tip_error_stats(probes: list[dict]) -> dict:
@@ -174,8 +291,7 @@ def correction_stats(trials: list[TrialResult]) -> dict:
 
 
 def write_json(summary: dict, path: str | Path) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True))
-    os.replace(tmp, p)
+    """Write an eval summary atomically (``deploy.cli_common.write_json``)."""
+    from .cli_common import write_json as _write
+
+    _write(summary, path)

@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def collector(out: Path, a: argparse.Namespace) -> list[str]:
     return [sys.executable, "-m", "collect.cli", "sim", "--out", str(out), "--reps", str(a.reps),
-            "--seed", str(a.seed), "--instrument", a.instrument, "--no-progress", "--json"]  # fmt: skip
+            "--seed", str(a.seed), "--instrument", a.instrument, "--no-progress", "--json", "-"]  # fmt: skip
 
 
 def episodes(path: Path) -> list[tuple[str, int, int, str]]:

@@ -26,7 +26,7 @@ def store(tmp_path: Path) -> Path:
 
 
 def test_info_json(store: Path, capsys) -> None:
-    assert main(["info", str(store), "--json"]) == 0
+    assert main(["info", str(store), "--json", "-"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["episodes"] == 4 and s["episodes_per_subtask"] == {"pick": 2, "place": 2}
     assert s["episodes_per_peg"] == {"0": {"pick": 1, "place": 1}, "1": {"pick": 1, "place": 1}}
@@ -47,7 +47,7 @@ def test_verify_ok_and_damaged(store: Path, capsys) -> None:
     (store / "data" / "rgb" / "2.0.0.0").unlink()
     assert main(["verify", str(store)]) == 1
     err = capsys.readouterr().err
-    assert "truncated array: data/rgb is missing 1 chunk file(s)" in err and "FAILED" in err
+    assert "truncated array: data/rgb is missing 1 chunk file(s)" in err and "problem(s)" in err
     assert main(["info", str(store)]) == 1
     assert "error:" in capsys.readouterr().err
 

@@ -27,7 +27,9 @@ TARGET = 14
 def _spawn(path: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "collect.synthetic", str(path), "--episodes", str(TARGET)]
     cmd += ["--height", str(H), "--width", str(W)]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[2])
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[2]
+    )
 
 
 def _committed_lines(out: str) -> list[int]:

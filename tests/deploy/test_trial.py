@@ -87,11 +87,9 @@ def test_ivs_needs_a_model(capsys):
 
 @pytest.mark.parametrize("bad", ["no_such_profile", "/nonexistent/x.toml"])
 def test_unknown_instrument_is_a_clear_error(bad, capsys):
-    assert (
-        deploy_main(["eval", "--instrument", bad, "--trials", "1", "--quiet", "--workers", "1"])
-        == 2
-    )
-    assert "no instrument profile" in capsys.readouterr().err
+    assert deploy_main(["eval", "--instrument", bad, "--trials", "1", "-q", "--workers", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "no instrument profile" in err and "Traceback" not in err and "trial/s" not in err
 
 
 def test_a_faulted_correction_never_completes_blind():

@@ -1,0 +1,193 @@
+"""The command-line convention shared by ``ivs-collect``, ``ivs-train`` and ``ivs-deploy``.
+
+docs/CLI.md states the convention; this module is its one implementation for the three tools
+that may import ``deploy`` (``sim2d`` imports none of our packages, so ``sim2d/cli.py`` keeps a
+small copy of ``version_string`` and ``run``, and ``tests/test_cli_convention.py`` checks that
+all four tools behave alike):
+
+- a human table on stdout; ``--json PATH`` writes the machine result (``-`` = stdout, then the
+  table is left out);
+- ``--no-progress`` turns progress bars (on stderr) off;
+- ``-v`` / ``-q`` set the logging level (INFO by default, ``-v`` DEBUG, ``-q`` WARNING, ``-qq``
+  ERROR);
+- exit 0 on success, 1 on a runtime error (one line on stderr, no traceback unless ``-v``), 2 on
+  a usage error (argparse's message, or ``UsageError``);
+- ``--version`` prints the package version and the git revision when there is one;
+- every flag has a help text and shows its default; a closed pipe (``| head``) ends quietly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(Exception):
+    """A combination of options that cannot work: exit 2 with the message."""
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the description's line breaks and appends ``(default: ...)`` to every flag."""
+
+
+def version_string(prog: str) -> str:
+    """``"PROG 0.1.0 (git 1a2b3c4)"``; the revision is left out outside a git checkout."""
+    try:
+        version = metadata.version("ivs")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    rev = git_revision()
+    return f"{prog} {version}" + (f" (git {rev})" if rev else "")
+
+
+def git_revision() -> str | None:
+    """The short git revision of the checkout this code runs from (``+dirty`` if changed)."""
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(
+            ["git", "describe", "--always", "--dirty=+dirty", "--abbrev=7"],
+            cwd=here, capture_output=True, text=True, timeout=2, check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev or None
+
+
+def parser(prog: str, description: str | None) -> argparse.ArgumentParser:
+    """A top-level parser with ``--version``, ``-v`` and ``-q``."""
+    p = argparse.ArgumentParser(prog=prog, description=description, formatter_class=HelpFormatter)
+    p.add_argument("--version", action="version", version=version_string(prog))
+    p.set_defaults(verbose=0, quiet=0)
+    add_verbosity(p)
+    return p
+
+
+def add_verbosity(p: argparse.ArgumentParser) -> None:
+    """``-v`` / ``-q`` on a (sub)parser; given after the subcommand they still count."""
+    p.add_argument(
+        "-v", "--verbose", action="count", default=argparse.SUPPRESS,
+        help="more logging: -v debug (and tracebacks on errors)",
+    )  # fmt: skip
+    p.add_argument(
+        "-q", "--quiet", action="count", default=argparse.SUPPRESS,
+        help="less logging: -q warnings only, -qq errors only",
+    )  # fmt: skip
+
+
+def subparsers(p: argparse.ArgumentParser) -> Any:
+    """The subcommand group; its parsers get the shared formatter and ``-v`` / ``-q``."""
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    add = sub.add_parser
+
+    def add_parser(name: str, **kw: Any) -> argparse.ArgumentParser:
+        kw.setdefault("formatter_class", HelpFormatter)
+        if "help" in kw:
+            kw.setdefault("description", kw["help"])
+        s = add(name, **kw)
+        add_verbosity(s)
+        return s
+
+    sub.add_parser = add_parser
+    return sub
+
+
+def add_json(p: argparse.ArgumentParser, what: str = "the result") -> None:
+    p.add_argument(
+        "--json", type=Path, default=None, metavar="PATH",
+        help=f"also write {what} as JSON to PATH ('-' = stdout, instead of the table)",
+    )  # fmt: skip
+
+
+def add_no_progress(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+
+
+def log_level(args: argparse.Namespace) -> int:
+    """INFO by default; each -v one level down, each -q one level up."""
+    steps = int(getattr(args, "quiet", 0)) - int(getattr(args, "verbose", 0))
+    return min(max(logging.INFO + 10 * steps, logging.DEBUG), logging.CRITICAL)
+
+
+def emit(result: Any, json_path: Path | None, table: Callable[[], str] | str) -> None:
+    """Print the human table, and write ``result`` as JSON where ``--json`` asks."""
+    if json_path is not None and str(json_path) == "-":
+        print(json.dumps(result, indent=2, sort_keys=True, default=str))
+        return
+    text = table() if callable(table) else table
+    if text:
+        print(text)
+    if json_path is not None:
+        write_json(result, json_path)
+        print(f"wrote {json_path}", file=sys.stderr)
+
+
+def write_json(result: Any, path: str | Path) -> None:
+    """Write JSON atomically (temp file + rename); the folder is created."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
+    os.replace(tmp, p)
+
+
+def table(rows: Sequence[tuple[str, Any]]) -> str:
+    """Two aligned columns."""
+    if not rows:
+        return ""
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def run(
+    prog: str,
+    build: Callable[[], argparse.ArgumentParser],
+    argv: Sequence[str] | None,
+    dispatch: Callable[[argparse.Namespace], int | None] | None = None,
+) -> int:
+    """Parse, configure logging, run ``dispatch(args)`` (default ``args.func(args)``) and map
+    what happens to the exit code of the convention."""
+    ap = build()
+    args = ap.parse_args(argv)  # exits 2 on a usage error
+    logging.basicConfig(
+        level=log_level(args), format="%(levelname)s %(name)s: %(message)s", force=True
+    )
+    verbose = int(getattr(args, "verbose", 0)) > 0
+    try:
+        rc = dispatch(args) if dispatch else args.func(args)
+        sys.stdout.flush()
+        return int(rc or 0)
+    except UsageError as e:
+        ap.print_usage(sys.stderr)
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except BrokenPipeError:
+        # the reader went away (`| head`): stop quietly, and keep Python from complaining again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # a runtime error: one line, the traceback only with -v
+        if verbose:
+            logging.getLogger(prog).exception("traceback")
+        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+def one_line(e: BaseException) -> str:
+    """An exception as one line that names the problem."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    if isinstance(e, OSError) and e.filename and str(e.filename) not in text:
+        text = f"{text}: {e.filename}"
+    return text

@@ -1,0 +1,60 @@
+"""Pictures of evaluation results (matplotlib, imported only here)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .stats import wilson_interval
+
+KINDS = ("pick", "place", "transfer")
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError as e:
+        raise ImportError("plots need matplotlib: pip install matplotlib") from e
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def cell_label(summary: dict) -> str:
+    """``"ivs@A (30 trials)"``."""
+    return f"{summary['policy']}@{summary['instrument']} ({summary['trials']} trials)"
+
+
+def plot_eval(summaries: list[dict], path: str | Path, title: str | None = None) -> Path:
+    """Pick, place and transfer success per evaluation cell, with 95 % Wilson intervals."""
+    if not summaries:
+        raise ValueError("nothing to plot")
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 + 1.3 * len(summaries) * 1.2), 3.6))
+    width = 0.8 / len(summaries)
+    x = np.arange(len(KINDS))
+    for j, s in enumerate(summaries):
+        rates, lo, hi = [], [], []
+        for kind in KINDS:
+            k, n = s[f"{kind}s_succeeded"], s[f"{kind}s_attempted"]
+            r = k / n if n else 0.0
+            a, b = wilson_interval(k, n)
+            rates.append(100 * r)
+            lo.append(100 * (r - a))
+            hi.append(100 * (b - r))
+        pos = x + (j - (len(summaries) - 1) / 2) * width
+        ax.bar(pos, rates, width, yerr=[lo, hi], capsize=3, label=cell_label(s))
+    ax.set_xticks(x, [f"{k} success" for k in KINDS])
+    ax.set_xlabel("subtask")
+    ax.set_ylabel("success rate (%), bars: 95 % Wilson interval")
+    ax.set_ylim(0, 105)
+    ax.legend(title="policy@instrument", fontsize=8, loc="lower right")
+    ax.set_title(title or "Peg transfer in the simulator")
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    return p

@@ -1,0 +1,86 @@
+"""Render a simulated trial as a video: the one renderer behind ``ivs-deploy replay`` and the
+trial video of ``scripts/reproduce.py``.
+
+``FrameGrabClock`` wraps the loop's clock: every ``period_s`` of simulated time it grabs the
+camera's frame (downscaled, with the time and the trial's progress written on it). Sleeping in
+pieces steps the same fixed physics steps and the simulated camera's frames are a function of the
+step count, so a trial run through this clock is the same trial as without it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from deploy.interfaces import Camera, Clock
+
+
+class FrameGrabClock:
+    """A ``Clock`` that records the camera every ``period_s`` while the loop sleeps."""
+
+    def __init__(
+        self,
+        clock: Clock,
+        camera: Camera,
+        period_s: float = 0.25,
+        size: tuple[int, int] = (416, 272),
+        caption: Callable[[], str] | None = None,
+    ) -> None:
+        if period_s <= 0:
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        self._clock, self._camera = clock, camera
+        self.period_s, self.size, self.caption = period_s, size, caption
+        self.next_t = 0.0
+        self.frames: list[np.ndarray] = []
+
+    def now(self) -> float:
+        return self._clock.now()
+
+    def sleep_until(self, t: float) -> None:
+        while self.next_t <= t:
+            self._clock.sleep_until(self.next_t)
+            self.frames.append(self._grab())
+            self.next_t += self.period_s
+        self._clock.sleep_until(t)
+
+    def _grab(self) -> np.ndarray:
+        import cv2
+
+        img = cv2.resize(self._camera.read().rgb, self.size, interpolation=cv2.INTER_AREA)
+        text = f"t = {self._clock.now():5.1f} s" + (f"  {self.caption()}" if self.caption else "")
+        for colour, (x, y) in (((0, 0, 0), (7, 17)), ((255, 255, 255), (6, 16))):
+            cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+        return img
+
+
+def write_video(frames: list[np.ndarray], path: str | Path, fps: float = 12.0) -> Path:
+    """Write RGB frames as ``.mp4`` (OpenCV), ``.gif`` (imageio) or ``.png`` (the middle frame)."""
+    import cv2
+
+    if not frames:
+        raise ValueError("no frames to write")
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    suffix = p.suffix.lower()
+    if suffix == ".png":
+        if not cv2.imwrite(str(p), cv2.cvtColor(frames[len(frames) // 2], cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {p}")
+    elif suffix == ".gif":
+        try:
+            import imageio.v2 as imageio
+        except ImportError as e:
+            raise ImportError("writing a GIF needs imageio: pip install imageio") from e
+        imageio.mimsave(p, frames, duration=1.0 / fps, loop=0)
+    elif suffix == ".mp4":
+        h, w = frames[0].shape[:2]
+        video = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if not video.isOpened():
+            raise OSError(f"could not open {p} for writing")
+        for f in frames:
+            video.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        video.release()
+    else:
+        raise ValueError(f"{p}: video must end in .mp4, .gif or .png")
+    return p
