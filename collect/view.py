@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from collect.store import DemoReader
+from deploy.trial_video import legend_bar
 
 TARGET = (60, 230, 60)  # green: the target peg (meta peg_px)
 ENCODER = (80, 160, 255)  # blue: the tool path from the encoders
@@ -84,20 +85,6 @@ def _crop_box(
     return x0, y0, min(w, x0 + 2 * half), min(h, y0 + 2 * half)
 
 
-def _key(cv2, width: int, has_truth: bool) -> np.ndarray:
-    bar = np.full((28, width, 3), 32, dtype=np.uint8)
-    items = [("target peg", TARGET), ("tool (encoders)", ENCODER)]
-    if has_truth:
-        items.append(("true tip (sim)", TRUE_TIP))
-    x = 8
-    for text, colour in items:
-        cv2.rectangle(bar, (x, 9), (x + 14, 21), colour, -1)
-        cv2.putText(bar, text, (x + 20, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (235, 235, 235), 1,
-                    cv2.LINE_AA)  # fmt: skip
-        x += 30 + 9 * len(text)
-    return bar
-
-
 def render_episode(cfg: ViewConfig) -> dict:
     """Draw the episode; returns what was drawn (episode metadata and frame count)."""
     import cv2
@@ -148,7 +135,9 @@ def render_episode(cfg: ViewConfig) -> dict:
         ]
         sheet = np.concatenate(rows, axis=0)
         head = _label(cv2, np.full((30, sheet.shape[1], 3), 32, dtype=np.uint8), title)
-        sheet = np.concatenate([head, sheet, _key(cv2, sheet.shape[1], len(paths) > 1)], axis=0)
+        key = [(TARGET, "target peg"), (ENCODER, "tool (encoders)")]
+        key += [(TRUE_TIP, "true tip (sim)")] if len(paths) > 1 else []
+        sheet = np.concatenate([head, sheet, legend_bar(sheet.shape[1], key)], axis=0)
         if not cv2.imwrite(str(out), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
             raise OSError(f"could not write {out}")
     else:

@@ -101,6 +101,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
     if a.trials < 1:
         raise cc.UsageError(f"--trials must be >= 1, got {a.trials}")
     cfg = _eval_config(a)
+    cc.check_out(a.json, "--json")
+    cc.check_out(a.plot, "--plot")
     summary, _ = evaluate(cfg, progress=not a.no_progress)
     cc.emit(summary, a.json, lambda: format_summary(summary))
     if a.plot:
@@ -113,6 +115,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
 def cmd_replay(a: argparse.Namespace) -> int:
     from .replay import ReplayConfig, replay
 
+    for path, flag in ((a.out, "--out"), (a.frame, "--frame"), (a.json, "--json")):
+        cc.check_out(path, flag)
     cfg = ReplayConfig(
         out=a.out,
         seed=a.seed,

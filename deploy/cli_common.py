@@ -131,9 +131,27 @@ def emit(result: Any, json_path: Path | None, table: Callable[[], str] | str) ->
         print(f"wrote {json_path}", file=sys.stderr)
 
 
+def check_out(path: str | Path | None, flag: str) -> None:
+    """Refuse, before any work, an output path whose folder cannot be made (a file on the way,
+    or no write permission); ``-`` and None pass."""
+    if path is None or str(path) == "-":
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"{flag} {p}: is a folder, expected a file name")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(f"{flag} {p}: {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK):
+                raise PermissionError(f"{flag} {p}: cannot write into {parent}")
+            return
+
+
 def write_json(result: Any, path: str | Path) -> None:
     """Write JSON atomically (temp file + rename); the folder is created."""
     p = Path(path)
+    check_out(p, "--json")
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(p.suffix + ".tmp")
     tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
@@ -157,12 +175,13 @@ def run(
     """Parse, configure logging, run ``dispatch(args)`` (default ``args.func(args)``) and map
     what happens to the exit code of the convention."""
     ap = build()
-    args = ap.parse_args(argv)  # exits 2 on a usage error
-    logging.basicConfig(
-        level=log_level(args), format="%(levelname)s %(name)s: %(message)s", force=True
-    )
-    verbose = int(getattr(args, "verbose", 0)) > 0
+    verbose = False
     try:
+        args = ap.parse_args(argv)  # exits 2 on a usage error (0 after --help / --version)
+        logging.basicConfig(
+            level=log_level(args), format="%(levelname)s %(name)s: %(message)s", force=True
+        )
+        verbose = int(getattr(args, "verbose", 0)) > 0
         rc = dispatch(args) if dispatch else args.func(args)
         sys.stdout.flush()
         return int(rc or 0)
@@ -171,9 +190,7 @@ def run(
         print(f"{prog}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:
-        # the reader went away (`| head`): stop quietly, and keep Python from complaining again
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
+        quiet_broken_pipe()
         return EXIT_OK
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
@@ -183,6 +200,13 @@ def run(
             logging.getLogger(prog).exception("traceback")
         print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
         return EXIT_ERROR
+
+
+def quiet_broken_pipe() -> None:
+    """The reader went away (``| head``): point stdout at /dev/null so that the flush at exit
+    does not complain again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
 
 
 def one_line(e: BaseException) -> str:

@@ -55,6 +55,22 @@ class FrameGrabClock:
         return img
 
 
+def legend_bar(width: int, items: list[tuple[tuple[int, int, int], str]]) -> np.ndarray:
+    """A dark RGB strip ``width`` px wide with a colour swatch and a text per item: the key
+    drawn under the pictures (``strip.png``, ``ivs-collect view`` sheets)."""
+    import cv2
+
+    bar = np.full((26, width, 3), 32, dtype=np.uint8)
+    x = 8
+    for colour, text in items:
+        cv2.rectangle(bar, (x, 8), (x + 14, 20), colour, -1)
+        cv2.putText(
+            bar, text, (x + 20, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (235, 235, 235), 1, cv2.LINE_AA
+        )
+        x += 30 + 8 * len(text)
+    return bar
+
+
 def write_video(frames: list[np.ndarray], path: str | Path, fps: float = 12.0) -> Path:
     """Write RGB frames as ``.mp4`` (OpenCV), ``.gif`` (imageio) or ``.png`` (the middle frame)."""
     import cv2

@@ -106,7 +106,8 @@ def main() -> int:
                 str(args.seed),
                 "--json",
                 str(js),
-                "--quiet",
+                "--no-progress",
+                "-q",
             ]
             if policy == "ivs":
                 cmd += ["--model", str(model)]

@@ -50,7 +50,12 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
+PROGRESS = True  # progress bars of every step (on stderr); --no-progress turns them off
+
+
 def run(*cmd: str) -> None:
+    if not PROGRESS and cmd[1] in ("sim", "fit", "fiducial", "calibrate", "eval"):
+        cmd = (*cmd, "--no-progress")
     log("+ " + " ".join(cmd))
     subprocess.run(cmd, check=True)
 
@@ -70,7 +75,6 @@ def collect_demos(out: Path) -> Path:
             "15",
             "--seed",
             str(DEMO_SEED),
-            "--no-progress",
         )
     return store
 
@@ -100,7 +104,6 @@ def train_models(out: Path, store: Path, epochs: int | None) -> dict[int, Path]:
                 str(k),
                 "--seed",
                 str(k),
-                "--no-progress",
             ]
             if epochs:
                 cmd += ["--epochs", str(epochs)]
@@ -137,7 +140,6 @@ def calibrate(out: Path) -> dict[str, Path]:
                 str(seed),
                 "--out",
                 str(data),
-                "--no-progress",
             )
         if not model.exists():
             run(str(BIN / "ivs-train"), "calibrate", "--data", str(data), "--out", str(model))
@@ -154,7 +156,7 @@ def cell(out: Path, name: str, trials: int, **kw) -> dict:
         return json.loads(path.read_text())
     log(f"evaluating {name} ({trials} trials)")
     cfg = EvalConfig(trials=trials, seed=REPORT_SEED, **kw)
-    summary, trial_results = evaluate(cfg, progress=False)
+    summary, trial_results = evaluate(cfg, progress=PROGRESS)
     dists = {
         k: [
             s.correction["distance_mm"]
@@ -503,11 +505,11 @@ def strip_and_gif(out: Path, model: Path) -> None:
     from deploy.servo import ServoConfig, VisualServo
     from deploy.sim_backend import SimSession
     from deploy.trial import run_trial
+    from deploy.trial_video import FrameGrabClock, legend_bar, write_video
 
     s = SimSession.make("B", REPORT_SEED + 999)
     seen: dict[str, list[np.ndarray]] = {"pick": [], "place": []}  # longest correction so far
     current: dict[str, list[np.ndarray]] = {"pick": [], "place": []}
-    gif: list[np.ndarray] = []
 
     class Spy:
         """The ensemble, recording what it saw and said (first correction of each kind)."""
@@ -556,23 +558,7 @@ def strip_and_gif(out: Path, model: Path) -> None:
                 cur.clear()
             return out_
 
-    class GifClock:
-        def __init__(self) -> None:
-            self.next = 0.0
-
-        def now(self) -> float:
-            return s.clock.now()
-
-        def sleep_until(self, t: float) -> None:
-            while self.next <= t:
-                s.clock.sleep_until(self.next)
-                gif.append(
-                    cv2.resize(s.camera.read().rgb, (416, 272), interpolation=cv2.INTER_AREA)
-                )
-                self.next += 0.25
-            s.clock.sleep_until(t)
-
-    clock = GifClock()
+    clock = FrameGrabClock(s.clock, s.camera, period_s=0.25, size=(416, 272))
     pol = OnnxEnsemble(model)
     servo = VisualServo(Spy(pol), clock=clock, cfg=ServoConfig(record_trace=False))
 
@@ -591,27 +577,35 @@ def strip_and_gif(out: Path, model: Path) -> None:
             pad = [np.zeros_like(crops[0])] * (6 - len(crops))
             rows.append(np.concatenate(crops + pad, axis=1))
     if rows:
-        cv2.imwrite(
-            str(out / "strip.png"), cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR)
-        )
+        strip = np.concatenate(rows, axis=0)
+        strip = np.concatenate([strip, legend_bar(strip.shape[1], STRIP_KEY)], axis=0)
+        cv2.imwrite(str(out / "strip.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+    gif = clock.frames
+    write_video(gif, out / "trial.mp4", fps=12)
+    # A small GIF of the first transfers (half scale, every other frame) for quick viewing.
     h, w = gif[0].shape[:2]
-    video = cv2.VideoWriter(str(out / "trial.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 12, (w, h))
-    for f in gif:
-        video.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    video.release()
-    # A small GIF of the first transfers (third scale, every other frame) for quick viewing.
     small = [cv2.resize(f, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for f in gif[:160:2]]
     imageio.mimsave(out / "trial.gif", small, duration=0.15, loop=0)
 
 
+STRIP_KEY = [
+    ((60, 230, 60), "target peg (crop centre)"),
+    ((80, 160, 255), "ensemble's mean action"),
+    ((255, 255, 255), "'stop': kappa members agree (p >= omega)"),
+]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    ap.add_argument("--out", type=Path, default=Path("out/reproduce"))
-    ap.add_argument("--trials", type=int, default=50)
+    ap.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output folder")
+    ap.add_argument("--trials", type=int, default=50, help="trials per evaluation cell")
     ap.add_argument("--epochs", type=int, default=None, help="override training epochs")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     args = ap.parse_args()
+    global PROGRESS
+    PROGRESS = not args.no_progress
     out = args.out
     (out / "cells").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

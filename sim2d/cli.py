@@ -1,22 +1,30 @@
 """``ivs-sim``: look at and benchmark the simulator.
 
-ivs-sim snapshot --instrument A --seed 0 --out scene.png
-ivs-sim bench [--json OUT]
-ivs-sim profiles
+  ivs-sim snapshot --instrument A --seed 0 --out scene.png
+  ivs-sim bench [--json PATH]
+  ivs-sim profiles
+
+Options follow the convention of all four tools (docs/CLI.md). sim2d imports none of our other
+packages, so the few lines of that convention it needs are written out here (``_run``,
+``_version``) instead of coming from ``deploy.cli_common``; a test checks that both agree.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
+import subprocess
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .profile import ProfileError, load_profile, shipped_profiles
+from .profile import load_profile, shipped_profiles
 from .world import PegWorld, Pose
 
 
@@ -57,34 +65,104 @@ def bench(seconds: float = 20.0) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="ivs-sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("snapshot", help="write a picture of a scene")
-    s.add_argument("--instrument", default="A", help="profile name or TOML path")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", type=Path, default=Path("scene.png"))
-    b = sub.add_parser("bench", help="physics and rendering speed")
-    b.add_argument("--json", type=Path, default=None)
-    sub.add_parser("profiles", help="list the shipped instrument profiles")
-    args = ap.parse_args(argv)
+PROG = "ivs-sim"
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def _version() -> str:
+    """``"ivs-sim 0.1.0 (git 1a2b3c4)"``, as ``deploy.cli_common.version_string`` writes it."""
     try:
-        if args.cmd == "snapshot":
-            print(snapshot(args.instrument, args.seed, args.out))
-        elif args.cmd == "bench":
-            r = bench()
-            print(json.dumps(r, indent=2))
-            if args.json:
-                args.json.write_text(json.dumps(r, indent=2))
-        elif args.cmd == "profiles":
-            for name in shipped_profiles():
-                p = load_profile(name)
-                print(f"{name:6s} {p.description}")
-    except ProfileError as e:
-        print(f"ivs-sim: {e}", file=sys.stderr)
-        return 2
+        version = metadata.version("ivs")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    try:
+        rev = subprocess.run(
+            ["git", "describe", "--always", "--dirty=+dirty", "--abbrev=7"],
+            cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=2,
+            check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        rev = ""
+    return f"{PROG} {version}" + (f" (git {rev})" if rev else "")
+
+
+def _verbosity(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                   help="more logging: -v debug (and tracebacks on errors)")  # fmt: skip
+    p.add_argument("-q", "--quiet", action="count", default=argparse.SUPPRESS,
+                   help="less logging: -q warnings only, -qq errors only")  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=_Formatter)
+    ap.add_argument("--version", action="version", version=_version())
+    ap.set_defaults(verbose=0, quiet=0)
+    _verbosity(ap)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def add(name: str, help: str) -> argparse.ArgumentParser:
+        s = sub.add_parser(name, help=help, description=help, formatter_class=_Formatter)
+        _verbosity(s)
+        return s
+
+    s = add("snapshot", "write a picture of a scene")
+    s.add_argument("--instrument", default="A", help="profile name or TOML path")
+    s.add_argument("--seed", type=int, default=0, help="scene seed")
+    s.add_argument("--out", type=Path, default=Path("scene.png"), help="PNG to write")
+    b = add("bench", "physics and rendering speed")
+    b.add_argument(
+        "--json", type=Path, default=None, metavar="PATH",
+        help="also write the measurements as JSON to PATH ('-' = stdout, instead of the table)",
+    )  # fmt: skip
+    add("profiles", "list the shipped instrument profiles")
+    return ap
+
+
+def _dispatch(args: argparse.Namespace) -> None:
+    if args.cmd == "snapshot":
+        print(snapshot(args.instrument, args.seed, args.out))
+    elif args.cmd == "bench":
+        r = bench()
+        if args.json is not None and str(args.json) == "-":
+            print(json.dumps(r, indent=2, sort_keys=True))
+            return
+        w = max(len(k) for k in r)
+        print("\n".join(f"{k:<{w}}  {v:.4g}" if isinstance(v, float) else f"{k:<{w}}  {v}"
+                        for k, v in r.items()))  # fmt: skip
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(r, indent=2, sort_keys=True) + "\n")
+            print(f"wrote {args.json}", file=sys.stderr)
+    elif args.cmd == "profiles":
+        for name in shipped_profiles():
+            print(f"{name:6s} {load_profile(name).description}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ivs-sim`` console script (exit 0 / 1 runtime error / 2 usage)."""
+    verbose = 0
+    try:
+        args = build_parser().parse_args(argv)  # exits 2 on a usage error
+        verbose, steps = args.verbose, args.quiet - args.verbose
+        logging.basicConfig(
+            level=min(max(logging.INFO + 10 * steps, logging.DEBUG), logging.CRITICAL),
+            format="%(levelname)s %(name)s: %(message)s", force=True,
+        )  # fmt: skip
+        _dispatch(args)
+        sys.stdout.flush()
+    except BrokenPipeError:  # `| head` closed the pipe: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # a runtime error: one line, the traceback only with -v
+        if verbose:
+            logging.getLogger(PROG).exception("traceback")
+        print(f"{PROG}: error: {' '.join(str(e).split()) or type(e).__name__}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,19 +1,22 @@
-"""``ivs-train``: a thin command line over :func:`train.fit.fit` and :func:`train.export.export`.
+"""``ivs-train``: a thin command line over ``train.fit.fit`` and ``train.export.export``.
 
-ivs-train fit --data STORE --out RUN_DIR [--ensemble K --epochs E --seed S ...]
-ivs-train export --run RUN_DIR --out MODEL.onnx
+  ivs-train fit --data STORE --out RUN_DIR [--ensemble K --epochs E --seed S ...]
+  ivs-train export --run RUN_DIR --out MODEL.onnx [--omega W --kappa K]
+  ivs-train calibrate --data CAL.npz --out CAL.onnx
+
+Options follow the convention of all four tools (docs/CLI.md).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from dataclasses import replace
+from pathlib import Path
 from typing import TYPE_CHECKING
 
-from collect.store import StoreError
+from deploy import cli_common as cc
 from deploy.preprocess import PreprocessConfig
 from train.dataset import AugmentConfig
 from train.model import ModelConfig
@@ -22,6 +25,7 @@ if TYPE_CHECKING:
     from train.fit import FitConfig
 
 log = logging.getLogger(__name__)
+PROG = "ivs-train"
 
 __all__ = ["build_fit_config", "main"]
 
@@ -34,32 +38,36 @@ def _ints(text: str) -> tuple[int, ...]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ivs-train", description="Train and export the IVS ensemble.")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = cc.parser(PROG, __doc__)
+    sub = cc.subparsers(p)
 
     d_model = ModelConfig()
     f = sub.add_parser("fit", help="train (or resume) an ensemble on a demo store")
     f.add_argument("--data", required=True, help="demo store directory")
     f.add_argument("--out", required=True, help="run directory (resumed if it holds this run)")
     f.add_argument("--ensemble", type=int, default=d_model.members, help="members k")
-    f.add_argument("--epochs", type=int, default=None, help="epochs (default from FitConfig)")
-    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--epochs", type=int, default=None, help="epochs (None: FitConfig's)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the members' splits and weights")
     f.add_argument("--batch-size", type=int, default=None, help="frames per member per step")
-    f.add_argument("--lr", type=float, default=None)
+    f.add_argument("--lr", type=float, default=None, help="learning rate (None: FitConfig's)")
     f.add_argument("--mu", type=float, default=None, help="termination loss weight")
     f.add_argument("--threads", type=int, default=None, help="torch threads")
     f.add_argument("--channels", type=_ints, default=None, help="conv channels, e.g. 16,32,64,64")
     f.add_argument("--hidden", type=int, default=None, help="dense head width")
-    f.add_argument("--dropout", type=float, default=None)
-    f.add_argument("--first-stride", type=int, default=None)
-    f.add_argument("--val-fraction", type=float, default=None)
-    f.add_argument("--member-fraction", type=float, default=None)
+    f.add_argument("--dropout", type=float, default=None, help="dense dropout (None: model's)")
+    f.add_argument("--first-stride", type=int, default=None, help="stride of the first conv")
+    f.add_argument(
+        "--val-fraction", type=float, default=None, help="trajectories held out for validation"
+    )
+    f.add_argument(
+        "--member-fraction", type=float, default=None, help="trajectories each member trains on"
+    )
     f.add_argument("--max-steps", type=int, default=None, help="cap steps per epoch (smoke runs)")
     f.add_argument("--crop-size", type=int, default=None, help="preprocessing crop side (px)")
     f.add_argument("--radius-px", type=float, default=None, help="colour-crop radius (px)")
     f.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
-    f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    cc.add_no_progress(f)
+    cc.add_json(f, "the run summary")
     f.add_argument("--fresh", action="store_true", help="fail instead of resuming a run in --out")
     f.add_argument("--stop-after", type=int, default=None, help="end after N epochs (resumable)")
 
@@ -74,15 +82,17 @@ def _parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--omega", type=float, default=None, help="default termination threshold")
     e.add_argument("--kappa", type=int, default=None, help="default members that must agree")
+    cc.add_json(e, "the export report")
 
     c = sub.add_parser("calibrate", help="fit the CAL baseline's tip model and export it")
     c.add_argument("--data", required=True, help=".npz from `ivs-collect fiducial`")
     c.add_argument("--out", required=True, help="output .onnx path")
     c.add_argument("--window", type=int, default=4, help="commands in the LSTM's history")
     c.add_argument("--members", type=int, default=3, help="ensemble size (median)")
-    c.add_argument("--steps", type=int, default=1500)
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--no-progress", action="store_true")
+    c.add_argument("--steps", type=int, default=1500, help="optimiser steps per member")
+    c.add_argument("--seed", type=int, default=0, help="seed of the members")
+    cc.add_no_progress(c)
+    cc.add_json(c, "the calibration report")
     return p
 
 
@@ -125,67 +135,80 @@ def build_fit_config(a: argparse.Namespace) -> FitConfig:
     )
 
 
+def cmd_fit(a: argparse.Namespace) -> int:
+    from train.fit import fit
+
+    res = fit(build_fit_config(a))
+    ens = res.final.get("ensemble", {})
+    out = {
+        "run": str(res.run_dir),
+        "wall_s": round(res.wall_s, 1),
+        "train_s": round(res.train_s, 1),
+        "complete": res.complete,
+        "val_ensemble": {
+            k: ens.get(k) for k in ("angle_mean_deg", "angle_median_deg", "precision", "recall")
+        },
+    }
+    rows = [(k, v) for k, v in out.items() if k != "val_ensemble"]
+    rows += [(f"validation {k}", _num(v)) for k, v in out["val_ensemble"].items()]
+    cc.emit(out, a.json, cc.table(rows))
+    return 0
+
+
+def cmd_export(a: argparse.Namespace) -> int:
+    from train.export import export
+
+    rep = export(a.run, a.out, reference_frames=a.reference_frames, omega=a.omega, kappa=a.kappa)
+    out = {
+        "out": str(rep.path),
+        "members": rep.members,
+        "ort_max_abs": rep.ort_max_abs,
+        "reference_max_abs": rep.reference_max_abs,
+        "parity_frames": rep.parity_frames,
+        "size_bytes": rep.size_bytes,
+    }
+    out.update(_redraw_curves(Path(a.run), rep.path))
+    cc.emit(out, a.json, cc.table([(k, _num(v)) for k, v in out.items()]))
+    return 0
+
+
+def _redraw_curves(run: Path, model: Path) -> dict[str, object]:
+    """Redraw the run's curves.png naming the omega / kappa the exported model carries."""
+    import json
+
+    from deploy.onnx_policy import OnnxEnsemble
+    from train.curves import plot_curves
+
+    pol = OnnxEnsemble(model, warmup=0)
+    metrics = run / "metrics.json"
+    if metrics.exists():
+        plot_curves(json.loads(metrics.read_text()).get("history", []), run / "curves.png",
+                    exported=(pol.omega, pol.kappa))  # fmt: skip
+    return {"omega": pol.omega, "kappa": pol.kappa}
+
+
+def cmd_calibrate(a: argparse.Namespace) -> int:
+    from train.calibration import CalFitConfig, fit_calibration
+
+    cfg = CalFitConfig(
+        data=a.data, out=a.out, window=a.window, members=a.members, steps=a.steps, seed=a.seed
+    )
+    out = fit_calibration(cfg, progress=not a.no_progress)
+    flat = [(k, _num(v)) for k, v in out.items() if not isinstance(v, dict)]
+    cc.emit(out, a.json, cc.table(flat))
+    return 0
+
+
+def _num(v: object) -> object:
+    return f"{v:.4g}" if isinstance(v, float) else v
+
+
+_COMMANDS = {"fit": cmd_fit, "export": cmd_export, "calibrate": cmd_calibrate}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ivs-train`` console script."""
-    a = _parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if a.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
-    try:
-        if a.cmd == "fit":
-            from train.fit import fit
-
-            res = fit(build_fit_config(a))
-            ens = res.final.get("ensemble", {})
-            print(
-                json.dumps(
-                    {
-                        "run": str(res.run_dir),
-                        "wall_s": round(res.wall_s, 1),
-                        "train_s": round(res.train_s, 1),
-                        "complete": res.complete,
-                        "val_ensemble": {
-                            k: ens.get(k)
-                            for k in ("angle_mean_deg", "angle_median_deg", "precision", "recall")
-                        },
-                    }
-                )
-            )
-        elif a.cmd == "export":
-            from train.export import export
-
-            rep = export(
-                a.run, a.out, reference_frames=a.reference_frames, omega=a.omega, kappa=a.kappa
-            )
-            print(
-                json.dumps(
-                    {
-                        "out": str(rep.path),
-                        "members": rep.members,
-                        "ort_max_abs": rep.ort_max_abs,
-                        "reference_max_abs": rep.reference_max_abs,
-                        "parity_frames": rep.parity_frames,
-                        "size_bytes": rep.size_bytes,
-                    }
-                )
-            )
-        elif a.cmd == "calibrate":
-            from train.calibration import CalFitConfig, fit_calibration
-
-            cfg = CalFitConfig(
-                data=a.data,
-                out=a.out,
-                window=a.window,
-                members=a.members,
-                steps=a.steps,
-                seed=a.seed,
-            )
-            print(json.dumps(fit_calibration(cfg, progress=not a.no_progress)))
-    except (StoreError, ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
-        log.error("%s", e)
-        return 2
-    return 0
+    return cc.run(PROG, _parser, argv, lambda a: _COMMANDS[a.cmd](a))
 
 
 if __name__ == "__main__":

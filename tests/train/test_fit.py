@@ -155,8 +155,8 @@ def test_subtask_selects_the_head() -> None:
 def test_fit_cli_writes_a_complete_run(store: Path, tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
     args = ["fit", "--data", str(store), "--out", str(run), "--ensemble", "2", "--epochs", "2"]
-    assert main(args + TINY_ARGS) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert main(args + TINY_ARGS + ["--json", "-"]) == 0
+    summary = json.loads(capsys.readouterr().out)
     assert summary["complete"] is True
     for name in ("config.json", "split.json", CHECKPOINT, "metrics.json", "curves.png"):
         assert (run / name).stat().st_size > 0, name

@@ -1,0 +1,136 @@
+"""All four tools follow one command-line convention (docs/CLI.md), through their real entry
+points: --version, help and a default on every flag, exit 0 / 1 / 2, one-line errors, a quiet
+end when the reader of stdout goes away."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import collect.cli
+import deploy.cli
+import sim2d.cli
+import train.cli
+from deploy import cli_common
+
+TOOLS = {
+    "ivs-sim": (sim2d.cli.build_parser, sim2d.cli.main, "sim2d.cli"),
+    "ivs-collect": (collect.cli.build_parser, collect.cli.main, "collect.cli"),
+    "ivs-train": (train.cli._parser, train.cli.main, "train.cli"),
+    "ivs-deploy": (deploy.cli.build_parser, deploy.cli.main, "deploy.cli"),
+}
+# A runtime error for each tool: the arguments parse, the work cannot be done.
+RUNTIME_ERRORS = {
+    "ivs-sim": ["snapshot", "--instrument", "no_such_profile"],
+    "ivs-collect": ["info", "/nonexistent/store"],
+    "ivs-train": ["export", "--run", "/nonexistent/run", "--out", "/tmp/x.onnx"],
+    "ivs-deploy": ["eval", "--instrument", "no_such_profile", "--trials", "1", "-q"],
+}
+
+
+# The daemon's own flags of `ivs-deploy serve` that do not yet follow the convention.
+SERVE_PENDING = {"log_level"}
+
+
+def _exit_code(main, argv: list[str]) -> int:
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    return e.value.code
+
+
+def _parsers(p: argparse.ArgumentParser, name: str):
+    yield name, p
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub_name, sub in action.choices.items():
+                yield from _parsers(sub, f"{name} {sub_name}")
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_version_names_the_package(tool: str, capsys) -> None:
+    assert _exit_code(TOOLS[tool][1], ["--version"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        out.startswith(f"{tool} 0.")
+        and out.strip().split(" ", 1)[1] == (cli_common.version_string(tool).split(" ", 1)[1])
+    )
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_every_flag_has_help_and_shows_its_default(tool: str) -> None:
+    build, _, _ = TOOLS[tool]
+    for name, p in _parsers(build(), tool):
+        assert issubclass(p.formatter_class, argparse.ArgumentDefaultsHelpFormatter), name
+        flags = {a.dest for a in p._actions}
+        assert {"verbose", "quiet"} <= flags, f"{name}: no -v / -q"
+        for a in p._actions:
+            if isinstance(a, (argparse._HelpAction, argparse._SubParsersAction)):
+                continue
+            if name == "ivs-deploy serve" and a.dest in SERVE_PENDING:
+                continue  # docs/CLI.md, "Not yet converted"
+            assert a.help and a.help != argparse.SUPPRESS, f"{name} {a.option_strings}: no help"
+            if a.option_strings and a.option_strings[0] == "--json":
+                assert a.metavar == "PATH" and "'-' = stdout" in a.help, name
+            if a.option_strings and a.option_strings[0] in ("--quiet", "--no-progress"):
+                assert a.option_strings[0] != "--quiet" or a.dest == "quiet", name
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_usage_error_exits_2(tool: str, capsys) -> None:
+    assert _exit_code(TOOLS[tool][1], ["no-such-command"]) == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_runtime_error_is_one_line_and_exit_1(tool: str, capsys) -> None:
+    _, main, _ = TOOLS[tool]
+    assert main(RUNTIME_ERRORS[tool]) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(f"{tool}: error: "), err
+    assert "Traceback" not in err[0]
+
+
+def test_bad_out_and_taken_port_are_one_line(tmp_path: Path, assets_dir: Path, capsys) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert deploy.cli.main(["eval", "-q", "--trials", "1", "--no-progress", "--workers", "1",
+                            "--json", str(blocker / "out.json")]) == 1  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a file, not a folder" in err[0], err
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        model = str(next(assets_dir.glob("*.onnx")))
+        assert deploy.cli.main(["serve", "-q", "--model", model, "--port", port]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ivs-deploy: error: ") and "in use" in err[0], err
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_closed_pipe_ends_quietly(tool: str) -> None:
+    module = TOOLS[tool][2]
+    r, w = os.pipe()
+    os.close(r)  # nobody reads: every write to stdout raises BrokenPipeError
+    try:
+        p = subprocess.run(
+            [sys.executable, "-m", module, "--help"], stdout=w, stderr=subprocess.PIPE,
+            text=True, timeout=60,
+        )  # fmt: skip
+    finally:
+        os.close(w)
+    assert p.returncode == 0 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr
+
+
+def test_log_levels() -> None:
+    ns = argparse.Namespace
+    assert cli_common.log_level(ns(verbose=0, quiet=0)) == 20
+    assert cli_common.log_level(ns(verbose=1, quiet=0)) == 10
+    assert cli_common.log_level(ns(verbose=0, quiet=1)) == 30
+    assert cli_common.log_level(ns(verbose=0, quiet=2)) == 40
