@@ -1,7 +1,11 @@
-# IVS routine tasks. `just --list` shows them all.
+# IVS routine tasks. `just --list` shows them all. Every recipe passes extra flags on to its
+# tool (`just train --epochs 3`, `just eval-ivs --trials 5`); the tools' convention: docs/CLI.md.
 set shell := ["bash", "-euo", "pipefail", "-c"]
 
 py := ".venv/bin/python"
+bin := ".venv/bin"
+# The validated pipeline: demos (seed 100) -> k = 4 fit (seed 4) -> export (omega 0.9, kappa 4),
+# the same recipe as the k = 4 model `just reproduce` trains into out/reproduce/.
 store := "data/demos_A"
 run := "runs/ivs_A_k4"
 model := "data/ivs_A_k4.onnx"
@@ -14,59 +18,72 @@ install:
     {{py}} -m pip install -q -e ".[dev]"
 
 # The main job on the simulator at a small budget (see README).
-demo: install
-    {{py}} scripts/demo.py
+demo *args: install
+    {{py}} scripts/demo.py {{args}}
 
 # Run the test suite (the command CI runs).
-test:
-    {{py}} -m pytest -q
+test *args:
+    {{py}} -m pytest -q {{args}}
 
 lint:
-    .venv/bin/ruff check . && .venv/bin/ruff format --check .
+    {{bin}}/ruff check . && {{bin}}/ruff format --check .
 
 fmt:
-    .venv/bin/ruff format . && .venv/bin/ruff check --fix .
+    {{bin}}/ruff format . && {{bin}}/ruff check --fix .
 
 # Interactive teleop collection on the simulator (keyboard, in the terminal).
-collect instrument="A":
-    .venv/bin/ivs-collect teleop --backend sim --out {{store}} --instrument {{instrument}}
+collect *args:
+    {{bin}}/ivs-collect teleop --backend sim --out {{store}} --instrument A {{args}}
 
-# Scripted-supervisor collection of the paper's 360 demonstrations.
-collect-sim instrument="A" seed="100":
-    .venv/bin/ivs-collect sim --out {{store}} --instrument {{instrument}} --reps 15 --seed {{seed}}
+# Scripted-supervisor collection of the paper's 360 demonstrations on instrument A.
+collect-sim *args:
+    {{bin}}/ivs-collect sim --out {{store}} --instrument A --reps 15 --seed 100 {{args}}
 
-train:
-    .venv/bin/ivs-train fit --data {{store}} --out {{run}} --ensemble 4
+# Look at one recorded episode: a contact sheet with the tool path and the target.
+view episode="0" *args:
+    {{bin}}/ivs-collect view {{store}} --episode {{episode}} --out out/episode_{{episode}}.png {{args}}
 
-export:
-    .venv/bin/ivs-train export --run {{run}} --out {{model}} --omega 0.9 --kappa 4
+# Fit the k = 4 ensemble on the demo store (reads what collect-sim writes).
+train *args:
+    {{bin}}/ivs-train fit --data {{store}} --out {{run}} --ensemble 4 --seed 4 {{args}}
+
+# Export the trained run to the model eval-ivs and serve read.
+export *args:
+    {{bin}}/ivs-train export --run {{run}} --out {{model}} --omega 0.9 --kappa 4 {{args}}
 
 # Uncalibrated baseline on one instrument (UNCAL reporting seeds start at 70000).
-eval-uncal instrument="A" trials="50" seed="70000":
-    .venv/bin/ivs-deploy eval --policy uncal --instrument {{instrument}} --trials {{trials}} --seed {{seed}} --json out/uncal_{{instrument}}.json
+eval-uncal instrument="A" *args:
+    {{bin}}/ivs-deploy eval --policy uncal --instrument {{instrument}} --trials 50 --seed 70000 --json out/uncal_{{instrument}}.json --plot out/uncal_{{instrument}}.png {{args}}
 
-eval-ivs instrument="A" trials="30" seed="60000":
-    .venv/bin/ivs-deploy eval --policy ivs --model {{model}} --instrument {{instrument}} --trials {{trials}} --seed {{seed}} --json out/ivs_{{instrument}}.json
+# IVS on one instrument with the exported model (reporting seeds 60000+).
+eval-ivs instrument="A" *args:
+    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first (about 15 min), or copy out/reproduce/ivs_A_k4.onnx there" >&2; exit 1; }
+    {{bin}}/ivs-deploy eval --policy ivs --model {{model}} --instrument {{instrument}} --trials 30 --seed 60000 --json out/ivs_{{instrument}}.json --plot out/ivs_{{instrument}}.png {{args}}
+
+# Re-run one IVS trial and render it (seed as in eval's per-trial rows).
+replay seed="60000" *args:
+    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first" >&2; exit 1; }
+    {{bin}}/ivs-deploy replay --policy ivs --model {{model}} --instrument A --seed {{seed}} --out out/trial_{{seed}}.mp4 {{args}}
 
 # Simulator speed: physics steps/s, render time, sim/wall ratio of a full trial.
-bench-sim:
-    {{py}} scripts/bench_sim.py
+bench-sim *args:
+    {{py}} scripts/bench_sim.py {{args}}
 
 # Preprocessing + inference latency for k = 1, 2, 4, 8.
-bench-infer:
-    {{py}} scripts/bench_infer.py
+bench-infer *args:
+    {{py}} scripts/bench_infer.py {{args}}
 
-# Calibration table of the uncalibrated baseline against the paper.
-calibrate-report trials="50" seed="70000":
-    {{py}} scripts/uncal_report.py --trials {{trials}} --seed {{seed}}
+# Calibration table of the uncalibrated baseline against the paper (seeds 70000+).
+calibrate-report *args:
+    {{py}} scripts/uncal_report.py --trials 50 --seed 70000 {{args}}
 
 snapshot:
-    .venv/bin/ivs-sim snapshot --instrument A --seed 0 --out docs/scene.png
+    {{bin}}/ivs-sim snapshot --instrument A --seed 0 --out docs/scene.png
 
-# Regenerate the committed CI regression model from data/demos_A.
-regress-model:
-    {{py}} scripts/make_regress_model.py --data {{store}}
+# Regenerate the committed CI regression model from the demo store.
+regress-model *args:
+    {{py}} scripts/make_regress_model.py --data {{store}} {{args}}
 
 # The paper's four tables in the simulator, from an empty folder (about 30 min on 2 cores).
-reproduce trials="50":
-    {{py}} scripts/reproduce.py --out out/reproduce --trials {{trials}}
+reproduce *args:
+    {{py}} scripts/reproduce.py --out out/reproduce --trials 50 {{args}}

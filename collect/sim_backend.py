@@ -2,7 +2,7 @@
 camera frames and encoder poses from ``world.camera`` / ``world.robot`` (plus the true tip,
 under a simulator-only name).
 
-Scene (BRIEF section 3): the target peg, and for a pick its block; 2 to 5 of the other pegs of
+Scene (the paper's protocol, docs/CONTRACTS.md): the target peg, and for a pick its block; 2 to 5 of the other pegs of
 the same group carry blocks at random non-overlapping yaws; for a place the block is in the jaws
 with a small grasp error. The tool (at travel height, jaws across the wall it grasps or holds)
 is put at a random start within ``start_radius_mm`` of the goal by a short approach move, so the

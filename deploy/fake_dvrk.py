@@ -1,4 +1,4 @@
-"""An in-package fake of the crtk / dvrk Python API and of PyKDL's frames (BRIEF section 6).
+"""An in-package fake of the crtk / dvrk Python API and of PyKDL's frames.
 
 Only the lowest layer is faked, so ``deploy.dvrk.DvrkRobot`` runs the same code in CI as on the
 robot. The fake mimics what the adapter relies on:

@@ -32,7 +32,7 @@ def plot_eval(summaries: list[dict], path: str | Path, title: str | None = None)
     if not summaries:
         raise ValueError("nothing to plot")
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 + 1.3 * len(summaries) * 1.2), 3.6))
+    fig, ax = plt.subplots(figsize=(max(6.0, 3.0 + 1.2 * len(summaries)), 4.2))
     width = 0.8 / len(summaries)
     x = np.arange(len(KINDS))
     for j, s in enumerate(summaries):
@@ -48,10 +48,13 @@ def plot_eval(summaries: list[dict], path: str | Path, title: str | None = None)
         ax.bar(pos, rates, width, yerr=[lo, hi], capsize=3, label=cell_label(s))
     ax.set_xticks(x, [f"{k} success" for k in KINDS])
     ax.set_xlabel("subtask")
-    ax.set_ylabel("success rate (%), bars: 95 % Wilson interval")
+    ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    ax.legend(title="policy@instrument", fontsize=8, loc="lower right")
-    ax.set_title(title or "Peg transfer in the simulator")
+    ax.legend(
+        title="policy@instrument (error bars: 95 % Wilson interval)", fontsize=8,
+        title_fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=min(3, len(summaries)),
+    )  # fmt: skip
+    ax.set_title(title or "Peg transfer in the simulator", fontsize=10)
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)

@@ -28,6 +28,9 @@ class ReplayConfig:
     width: int = 416  # video width in px (height keeps the camera's aspect ratio)
 
     def __post_init__(self) -> None:
+        for path in (self.out, self.frame_png):
+            if path is not None and Path(path).suffix.lower() not in (".mp4", ".gif", ".png"):
+                raise ValueError(f"{path}: video must end in .mp4, .gif or .png")
         if self.width < 16:
             raise ValueError(f"width must be >= 16 px, got {self.width}")
         if self.max_frames is not None and self.max_frames < 1:
@@ -41,11 +44,11 @@ def replay(cfg: ReplayConfig) -> dict:
     grab: list[FrameGrabClock] = []
 
     def wrap(session) -> FrameGrabClock:
-        h, w = session.camera.read().rgb.shape[:2]
+        h, w = session.camera.shape  # not camera.read(): that would fix a frame early
         size = (cfg.width, max(1, round(cfg.width * h / w)))
-        grab.append(
-            FrameGrabClock(session.clock, session.camera, cfg.period_s, size, lambda: label)
-        )
+        # world.render, not camera.read: the grab must not change what the policy sees
+        source = session.world.render
+        grab.append(FrameGrabClock(session.clock, source, cfg.period_s, size, lambda: label))
         return grab[0]
 
     trial, _ = run_one_trial(ecfg, cfg.seed, wrap_clock=wrap)

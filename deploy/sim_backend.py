@@ -9,7 +9,9 @@ def _sim2d():
     try:
         import sim2d
     except ImportError as e:  # pragma: no cover - depends on the install
-        raise ImportError("the sim backend needs the simulator: pip install 'ivs[sim]'") from e
+        raise ImportError(
+            "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
+        ) from e
     return sim2d
 
 

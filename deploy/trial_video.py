@@ -1,10 +1,13 @@
 """Render a simulated trial as a video: the one renderer behind ``ivs-deploy replay`` and the
 trial video of ``scripts/reproduce.py``.
 
-``FrameGrabClock`` wraps the loop's clock: every ``period_s`` of simulated time it grabs the
-camera's frame (downscaled, with the time and the trial's progress written on it). Sleeping in
-pieces steps the same fixed physics steps and the simulated camera's frames are a function of the
-step count, so a trial run through this clock is the same trial as without it.
+``FrameGrabClock`` wraps the loop's clock: every ``period_s`` of simulated time it grabs a frame
+from ``source`` (downscaled, with the time and a caption written on it). Sleeping in pieces steps
+the same fixed physics steps, so a trial run through this clock is the same trial as without
+it — provided ``source`` does not disturb what the policy sees. The simulated camera renders a
+frame on its first read within a camera period and serves that frame for the rest of the period,
+so grab with ``world.render`` (a pure function of the state and the step count), not with
+``camera.read``.
 """
 
 from __future__ import annotations
@@ -14,23 +17,24 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.interfaces import Camera, Clock
+from deploy.interfaces import Clock
 
 
 class FrameGrabClock:
-    """A ``Clock`` that records the camera every ``period_s`` while the loop sleeps."""
+    """A ``Clock`` that records ``source()`` (an RGB frame) every ``period_s`` while the loop
+    sleeps."""
 
     def __init__(
         self,
         clock: Clock,
-        camera: Camera,
+        source: Callable[[], np.ndarray],
         period_s: float = 0.25,
         size: tuple[int, int] = (416, 272),
         caption: Callable[[], str] | None = None,
     ) -> None:
         if period_s <= 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
-        self._clock, self._camera = clock, camera
+        self._clock, self._source = clock, source
         self.period_s, self.size, self.caption = period_s, size, caption
         self.next_t = 0.0
         self.frames: list[np.ndarray] = []
@@ -48,7 +52,7 @@ class FrameGrabClock:
     def _grab(self) -> np.ndarray:
         import cv2
 
-        img = cv2.resize(self._camera.read().rgb, self.size, interpolation=cv2.INTER_AREA)
+        img = cv2.resize(self._source(), self.size, interpolation=cv2.INTER_AREA)
         text = f"t = {self._clock.now():5.1f} s" + (f"  {self.caption()}" if self.caption else "")
         for colour, (x, y) in (((0, 0, 0), (7, 17)), ((255, 255, 255), (6, 16))):
             cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)

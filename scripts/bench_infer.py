@@ -8,7 +8,8 @@ matches). PyTorch eager runs the same model in the same process as the reference
 
     python scripts/bench_infer.py [--calls 500] [--out out/bench_infer.json]
 
-Goal (issue 4): k = 4 under 10 ms p99 on one thread, k = 8 under 20 ms.
+Goal: k = 4 under 10 ms p99 on one thread, k = 8 under 20 ms (the 10 Hz loop's budget, see
+docs/DEPLOY.md).
 """
 
 from __future__ import annotations

@@ -558,7 +558,7 @@ def strip_and_gif(out: Path, model: Path) -> None:
                 cur.clear()
             return out_
 
-    clock = FrameGrabClock(s.clock, s.camera, period_s=0.25, size=(416, 272))
+    clock = FrameGrabClock(s.clock, s.world.render, period_s=0.25, size=(416, 272))
     pol = OnnxEnsemble(model)
     servo = VisualServo(Spy(pol), clock=clock, cfg=ServoConfig(record_trace=False))
 

@@ -4,7 +4,10 @@ Runs UNCAL on A, B, C and ideal over reporting seeds, then measures how the tip 
 the direction of the last motion (the dead band shows on reversal). Writes out/uncal_report.md
 and out/uncal_report.json.
 
-    python scripts/uncal_report.py --trials 50 --seed 50000
+    python scripts/uncal_report.py --trials 50 --seed 70000
+
+Reporting seeds for UNCAL start at 70000 (50000-50049 are retired: they were looked at during
+calibration).
 """
 
 from __future__ import annotations
@@ -45,9 +48,9 @@ def direction_dependence(instrument: str, seed: int, n: int = 40) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--trials", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=50000)
-    ap.add_argument("--out", type=Path, default=Path("out"))
+    ap.add_argument("--trials", type=int, default=50, help="trials per instrument")
+    ap.add_argument("--seed", type=int, default=70000, help="first reporting seed")
+    ap.add_argument("--out", type=Path, default=Path("out"), help="folder for the report")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}

@@ -1,0 +1,63 @@
+"""``ivs-collect`` teleop flags on the dVRK, the one-instrument rule, and ``view``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import collect.record
+from collect.cli import main
+from collect.protocol import ProtocolConfig
+from collect.record import SimRecordConfig, check_instrument, record_sim
+
+pytest.importorskip("sim2d")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("view") / "demos"
+    cfg = SimRecordConfig(out=out, protocol=ProtocolConfig(reps=1, pegs=(4,), subtasks=("pick",)),
+                          progress=False)  # fmt: skip
+    record_sim(cfg)
+    return out
+
+
+def test_dvrk_teleop_needs_an_instrument_label(tmp_path: Path, capsys) -> None:
+    assert main(["teleop", "--backend", "dvrk", "--out", str(tmp_path / "d")]) == 2
+    assert "--instrument" in capsys.readouterr().err
+
+
+def test_dvrk_teleop_records_with_the_frame_map_of_dvrk_config(tmp_path: Path, monkeypatch) -> None:
+    toml = tmp_path / "psm.toml"
+    toml.write_text('arm = "PSM2"\norigin_m = [-0.05, 0.02]\naxes = [[1.0, 0.0], [0.0, -1.0]]\n')
+    seen = {}
+    monkeypatch.setattr(collect.record, "record_teleop", lambda cfg: seen.setdefault("cfg", cfg))
+    args = ["teleop", "--backend", "dvrk", "--out", str(tmp_path / "d"), "--instrument", "LND-7",
+            "--dvrk-config", str(toml), "--camera", "ros:/zivid/image", "--json", "-"]  # fmt: skip
+    assert main(args) == 0
+    cfg = seen["cfg"]
+    assert cfg.dvrk.instrument == "LND-7" and cfg.camera == "ros:/zivid/image"
+    d = cfg.dvrk.dvrk
+    assert d.arm == "PSM2" and d.origin_m == (-0.05, 0.02) and d.axes == ((1.0, 0.0), (0.0, -1.0))
+    assert d.node_name == "ivs_collect" and d.home_on_connect is False  # the recorder never homes
+
+
+def test_resuming_with_another_instrument_is_refused(store: Path, capsys) -> None:
+    check_instrument(store, "A")  # same instrument: fine
+    check_instrument(store, "B", allow_mixed=True)
+    with pytest.raises(ValueError, match="instrument A, not 'B'.*--allow-mixed"):
+        check_instrument(store, "B")
+    assert main(["sim", "--out", str(store), "--instrument", "B", "--reps", "1", "--pegs", "4",
+                 "--no-progress"]) == 1  # fmt: skip
+    assert "--allow-mixed" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("suffix", [".png", ".gif"])
+def test_view_draws_an_episode(store: Path, tmp_path: Path, suffix: str, capsys) -> None:
+    out = tmp_path / f"sheet{suffix}"
+    assert main(["view", str(store), "--episode", "-1", "--out", str(out), "--max-frames", "4",
+                 "--tile-px", "64", "-q"]) == 0  # fmt: skip
+    assert out.stat().st_size > 0 and "pick peg 4" in capsys.readouterr().out
+    assert main(["view", str(store), "--episode", "9", "--out", str(out)]) == 1
+    assert "episode 9 out of range" in capsys.readouterr().err

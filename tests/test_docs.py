@@ -1,0 +1,128 @@
+"""What the README and the justfile tell a user stays true: every ``ivs-*`` command in the
+README's bash blocks parses with the real parser (and its ``--help`` runs), every ``just``
+recipe it names exists, the recipes' paths form one pipeline, and no comment or doc cites a
+document outside the repository."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+import collect.cli
+import deploy.cli
+import sim2d.cli
+import train.cli
+
+ROOT = Path(__file__).resolve().parents[1]
+PARSERS = {
+    "ivs-sim": sim2d.cli.build_parser,
+    "ivs-collect": collect.cli.build_parser,
+    "ivs-train": train.cli._parser,
+    "ivs-deploy": deploy.cli.build_parser,
+}
+
+
+def _bash_commands(markdown: str) -> list[list[str]]:
+    """Commands in ```bash blocks: continuation lines joined, comments dropped."""
+    out = []
+    for block in re.findall(r"```bash\n(.*?)```", markdown, flags=re.S):
+        text = block.replace("\\\n", " ")
+        for line in text.splitlines():
+            words = shlex.split(line, comments=True)
+            if words:
+                out.append(words)
+    return out
+
+
+def _readme_commands(tool_prefix: str) -> list[list[str]]:
+    cmds = _bash_commands((ROOT / "README.md").read_text())
+    return [c for c in cmds if Path(c[0]).name.startswith(tool_prefix)]
+
+
+README_IVS = _readme_commands("ivs-")
+
+
+def test_readme_has_commands_of_all_four_tools() -> None:
+    assert {Path(c[0]).name for c in README_IVS} == set(PARSERS)
+
+
+@pytest.mark.parametrize("cmd", README_IVS, ids=lambda c: " ".join(c[:2]))
+def test_readme_command_parses_and_its_help_runs(cmd: list[str], capsys) -> None:
+    build = PARSERS[Path(cmd[0]).name]
+    args = cmd[1:]
+    if "..." not in args:
+        build().parse_args(args)  # a flag the tool does not have exits 2 and fails here
+    sub = [a for a in args[:1] if not a.startswith("-")]
+    with pytest.raises(SystemExit) as e:
+        build().parse_args([*sub, "--help"])
+    assert e.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+JUST = shutil.which("just") or str(ROOT / ".venv" / "bin" / "just")
+
+
+def _just(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [JUST, "--justfile", str(ROOT / "justfile"), *args],
+        capture_output=True, text=True, check=True, cwd=ROOT,
+    )  # fmt: skip
+
+
+def _dry(recipe: str) -> list[str]:
+    """The tool command a recipe runs (``just -n`` prints it, variables filled in, on stderr)."""
+    lines = [ln for ln in _just("-n", recipe).stderr.splitlines() if "ivs-" in ln]
+    return shlex.split(lines[-1])
+
+
+def _flag(cmd: list[str], name: str) -> str:
+    return cmd[cmd.index(name) + 1]
+
+
+@pytest.mark.skipif(not Path(JUST).exists(), reason="no just")
+def test_justfile_paths_form_one_pipeline() -> None:
+    collect_sim, train_, export, eval_ivs, replay = (
+        _dry(r) for r in ("collect-sim", "train", "export", "eval-ivs", "replay")
+    )
+    assert _flag(train_, "--data") == _flag(collect_sim, "--out")
+    assert _flag(export, "--run") == _flag(train_, "--out")
+    assert _flag(eval_ivs, "--model") == _flag(export, "--out") == _flag(replay, "--model")
+    # the validated recipe: demo seed 100, fit seed 4, omega 0.9 / kappa 4 (as reproduce.py)
+    assert _flag(collect_sim, "--seed") == "100" and _flag(train_, "--seed") == "4"
+    assert (_flag(export, "--omega"), _flag(export, "--kappa")) == ("0.9", "4")
+    for cmd in (collect_sim, train_, export, eval_ivs, replay):
+        tool = Path(cmd[0]).name
+        PARSERS[tool]().parse_args(cmd[1:])
+    recipes = set(_just("--summary").stdout.split())
+    for words in _bash_commands((ROOT / "README.md").read_text()):
+        if Path(words[0]).name == "just":
+            assert words[1] in recipes, f"README names `just {words[1]}`, no such recipe"
+
+
+# Files owned elsewhere that still cite documents outside the repository; empty it as they go.
+CITATIONS_PENDING = {
+    "deploy/daemon.py", "deploy/onnx_policy.py", "deploy/servo.py", "sim2d/geometry.py",
+    "docs/DEPLOY.md",
+}  # fmt: skip
+CITATION = re.compile(r"BRIEF|\bissue[ -]\d|the lead\b|lead's|shared/")
+
+
+def test_no_citations_of_documents_outside_the_repository() -> None:
+    tracked = subprocess.run(
+        ["git", "ls-files", "*.py", "*.md", "justfile", "*.toml"],
+        capture_output=True, text=True, cwd=ROOT, check=True,
+    ).stdout.split()  # fmt: skip
+    if not tracked:
+        pytest.skip("not a git checkout")
+    bad = []
+    for rel in tracked:
+        if rel in CITATIONS_PENDING or rel == "tests/test_docs.py":
+            continue
+        text = (ROOT / rel).read_text(errors="replace")
+        bad += [f"{rel}:{i}" for i, ln in enumerate(text.splitlines(), 1) if CITATION.search(ln)]
+    assert not bad, f"cite the fact or docs/ instead: {bad}"
