@@ -266,8 +266,10 @@ def cmd_teleop(a: argparse.Namespace) -> int:
         out=Path(a.out), backend=a.backend, instrument=a.instrument or "A", protocol=_protocol(a),
         user=a.user, step_mm=a.step, view_png=Path(a.view) if a.view else None, dvrk=dvrk,
         camera=a.camera, camera_config=Path(a.camera_config) if a.camera_config else None,
-        allow_mixed=a.allow_mixed,
+        allow_mixed=a.allow_mixed, dry_run=a.dry_run,
     )  # fmt: skip
+    if a.dry_run and a.backend != "dvrk":
+        raise cc.UsageError("--dry-run is for --backend dvrk (the sim backend is already a sim)")
     summary = record_teleop(cfg)
     cc.emit(summary, a.json, lambda: _session_table(summary))
     return 0
@@ -302,6 +304,10 @@ def _add_teleop(sub: Any) -> None:
     )  # fmt: skip
     s.add_argument("--camera", default="opencv:0", help="dvrk: " + CAMERA_SPEC_HELP)
     s.add_argument("--camera-config", default=None, help="dvrk: TOML/JSON with the affine")
+    s.add_argument(
+        "--dry-run", action="store_true",
+        help="dvrk: record from the in-package fake arm (deploy.fake_dvrk), e.g. with --camera fake",
+    )  # fmt: skip
     cc.add_json(s, "the session summary")
     s.set_defaults(func=cmd_teleop)
 

@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
@@ -40,7 +40,11 @@ from collect.protocol import (
 from collect.schema import StoreError
 from collect.store import DemoWriter, store_size_bytes
 from deploy.camera import CameraConfig, load_camera_config, open_camera
-from deploy.interfaces import Camera
+from deploy.interfaces import Camera, Clock
+
+if TYPE_CHECKING:
+    from collect.dvrk_backend import DvrkRecorderConfig
+    from collect.sim_backend import SimStageConfig
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +57,7 @@ class SimRecordConfig:
     instrument: str = "A"  # shipped profile name or path to a profile TOML
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-    stage: Any = None  # collect.sim_backend.SimStageConfig; None = defaults
+    stage: SimStageConfig | None = None  # None = defaults
     durable: bool = False  # fsync each commit (a simulated dataset can be regenerated)
     progress: bool = True  # show a progress bar
     allow_mixed: bool = False  # resume a store recorded with another instrument
@@ -71,11 +75,12 @@ class TeleopConfig:
     step_mm: float = 0.5  # sim: one key press moves this far
     view_png: Path | None = Path("ivs-view.png")  # sim: the newest frame, for any image viewer
     durable: bool = True  # human demonstrations are precious: fsync every commit
-    dvrk: Any = None  # collect.dvrk_backend.DvrkRecorderConfig; None = defaults
+    dvrk: DvrkRecorderConfig | None = None  # None = defaults
     camera: str = "opencv:0"  # dvrk: KIND:SOURCE, see deploy.camera.open_camera
     camera_config: Path | None = None  # dvrk: TOML/JSON with the camera's world->pixel affine
     realtime: bool = True  # sim: pace the simulation to the wall clock (tests turn it off)
     allow_mixed: bool = False  # resume a store recorded with another instrument
+    dry_run: bool = False  # dvrk: record from deploy.fake_dvrk.FakeDvrk instead of the arm
 
 
 @dataclass
@@ -189,7 +194,7 @@ def _summary(path: Path, result: SessionResult, wall_s: float) -> dict[str, Any]
 
 def record_teleop(
     cfg: TeleopConfig, keys: KeySource | None = None, out: TextIO | None = None,
-    modules: Any = None, camera: Any = None, clock: Any = None,
+    modules: Any = None, camera: Camera | None = None, clock: Clock | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Interactive collection. ``keys`` defaults to the terminal (raw mode); tests inject keys,
     and for the dVRK a fake crtk/dvrk (``modules``), camera and clock."""
@@ -216,6 +221,10 @@ def record_teleop(
             from collect.dvrk_backend import DvrkBackend, DvrkRecorderConfig
 
             dcfg = cfg.dvrk or DvrkRecorderConfig(instrument=cfg.instrument)
+            if modules is None and cfg.dry_run:
+                from deploy.fake_dvrk import FakeDvrk
+
+                modules = FakeDvrk(convention="tuple")
             cam = camera if camera is not None else stack.enter_context(_open_camera(cfg))
             backend = stack.enter_context(DvrkBackend(dcfg, cam, modules=modules, clock=clock))
             operator = ConsoleRecorder(keys, user=cfg.user, out=out)

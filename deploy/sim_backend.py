@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
+
+from .interfaces import Camera, Clock, Robot
 
 
 def _sim2d():
@@ -33,10 +36,10 @@ class SimReferee:
 class SimSession:
     """A world plus the pieces a trial needs, built from an instrument name or path."""
 
-    world: object
-    robot: object
-    camera: object
-    clock: object
+    world: Any  # sim2d.PegWorld (deploy does not import sim2d at module level)
+    robot: Robot
+    camera: Camera
+    clock: Clock
     referee: SimReferee
 
     @classmethod

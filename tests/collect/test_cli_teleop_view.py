@@ -61,3 +61,22 @@ def test_view_draws_an_episode(store: Path, tmp_path: Path, suffix: str, capsys)
     assert out.stat().st_size > 0 and "pick peg 4" in capsys.readouterr().out
     assert main(["view", str(store), "--episode", "9", "--out", str(out)]) == 1
     assert "episode 9 out of range" in capsys.readouterr().err
+
+
+def test_dvrk_dry_run_records_from_the_fake_arm_and_fake_camera(tmp_path: Path) -> None:
+    import io
+
+    from collect.operators import ScriptedKeys
+    from collect.record import TeleopConfig, record_teleop
+    from collect.store import DemoReader
+
+    cfg = TeleopConfig(
+        out=tmp_path / "dry", backend="dvrk", instrument="dry-run", camera="fake:64x48",
+        protocol=ProtocolConfig(reps=1, pegs=(2,), subtasks=("pick",)), dry_run=True,
+        durable=False,
+    )  # fmt: skip
+    keys = ScriptedKeys(["space", None, None, "enter", "a"])
+    s = record_teleop(cfg, keys=keys, out=io.StringIO())
+    assert s["session"]["complete"] and s["episodes"] == 1
+    r = DemoReader(cfg.out)
+    assert r.meta["instrument"] == ["dry-run"] and r.episode(0).data["rgb"].shape[1:] == (48, 64, 3)
