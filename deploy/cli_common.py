@@ -32,6 +32,20 @@ from typing import Any
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 
 
+class StderrHandler(logging.StreamHandler):
+    """Logs to whatever ``sys.stderr`` is at the time of each record (not the stream of the
+    moment it was made), so a CLI called in-process by a test does not hold on to a closed
+    capture stream."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
 class UsageError(Exception):
     """A combination of options that cannot work: exit 2 with the message."""
 
@@ -179,8 +193,9 @@ def run(
     try:
         args = ap.parse_args(argv)  # exits 2 on a usage error (0 after --help / --version)
         logging.basicConfig(
-            level=log_level(args), format="%(levelname)s %(name)s: %(message)s", force=True
-        )
+            level=log_level(args), format="%(levelname)s %(name)s: %(message)s",
+            handlers=[StderrHandler()], force=True,
+        )  # fmt: skip
         verbose = int(getattr(args, "verbose", 0)) > 0
         rc = dispatch(args) if dispatch else args.func(args)
         sys.stdout.flush()

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from reproduce import collect_demos  # scripts/ is on sys.path when this file runs
+
 BIN = Path(sys.executable).parent
 
 
@@ -27,11 +29,11 @@ def run(*cmd: str) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    ap.add_argument("--out", type=Path, default=Path("out/demo"))
+    ap.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
     ap.add_argument("--reps", type=int, default=8, help="demos per peg and subtask")
-    ap.add_argument("--epochs", type=int, default=10)
+    ap.add_argument("--epochs", type=int, default=10, help="training epochs")
     ap.add_argument("--trials", type=int, default=10, help="trials per instrument and policy")
     ap.add_argument("--seed", type=int, default=60000, help="first evaluation seed")
     ap.add_argument("--fresh", action="store_true", help="delete --out first")
@@ -51,18 +53,7 @@ def main() -> int:
         "--out",
         str(args.out / "scene.png"),
     )
-    run(
-        str(BIN / "ivs-collect"),
-        "sim",
-        "--out",
-        str(store),
-        "--instrument",
-        "A",
-        "--reps",
-        str(args.reps),
-        "--seed",
-        "100",
-    )
+    collect_demos(args.out, reps=args.reps)  # the same step as reproduce.py's, smaller
     run(
         str(BIN / "ivs-train"),
         "fit",

@@ -61,9 +61,11 @@ def run(*cmd: str) -> None:
 
 
 # --- pipeline steps ----------------------------------------------------------------------------
-def collect_demos(out: Path) -> Path:
+def collect_demos(out: Path, reps: int = 15) -> Path:
+    """Instrument A's demonstrations (``reps`` per peg and subtask, demo seed 100) in
+    ``out/demos_A``; an existing complete store is kept, a partial one resumed."""
     store = out / "demos_A"
-    if not (store / "meta").exists() or _episodes(store) < 360:
+    if not (store / "meta").exists() or _episodes(store) < 24 * reps:
         run(
             str(BIN / "ivs-collect"),
             "sim",
@@ -72,7 +74,7 @@ def collect_demos(out: Path) -> Path:
             "--instrument",
             "A",
             "--reps",
-            "15",
+            str(reps),
             "--seed",
             str(DEMO_SEED),
         )

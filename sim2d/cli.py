@@ -89,6 +89,18 @@ def _version() -> str:
     return f"{PROG} {version}" + (f" (git {rev})" if rev else "")
 
 
+class _Stderr(logging.StreamHandler):
+    """Logs to the current ``sys.stderr`` (as ``deploy.cli_common.StderrHandler``)."""
+
+    @property  # type: ignore[override]
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def _verbosity(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
                    help="more logging: -v debug (and tracebacks on errors)")  # fmt: skip
@@ -149,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         verbose, steps = args.verbose, args.quiet - args.verbose
         logging.basicConfig(
             level=min(max(logging.INFO + 10 * steps, logging.DEBUG), logging.CRITICAL),
-            format="%(levelname)s %(name)s: %(message)s", force=True,
+            format="%(levelname)s %(name)s: %(message)s", handlers=[_Stderr()], force=True,
         )  # fmt: skip
         _dispatch(args)
         sys.stdout.flush()

@@ -24,3 +24,21 @@ def repo_root() -> Path:
 def assets_dir() -> Path:
     """``tests/assets``: the committed regression model and its crops digest."""
     return ASSETS
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """A CLI run in-process configures root logging (level and handler); put it back after each
+    test so that one test's configuration never writes into another's closed capture stream."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)

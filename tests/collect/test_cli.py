@@ -8,21 +8,11 @@ from pathlib import Path
 import pytest
 
 from collect.cli import main
-from collect.store import DemoWriter
-from collect.synthetic import store_attrs, synthetic_episode
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> Path:
-    path = tmp_path / "demos"
-    with DemoWriter.open(path, attrs=store_attrs(8, 6), durable=False) as w:
-        for i in range(4):
-            meta, frames = synthetic_episode(i, 6, 8)
-            w.begin_episode(meta)
-            for f in frames:
-                w.add_frame(**f)
-            w.commit_episode()
-    return path
+def store(tmp_path: Path, make_synthetic_store) -> Path:
+    return make_synthetic_store(tmp_path / "demos", 4, 6, 8)
 
 
 def test_info_json(store: Path, capsys) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import zarr
 
 from collect.store import DemoReader, DemoWriter
-from collect.synthetic import store_attrs, synthetic_episode
+from collect.synthetic import store_attrs
 
 
 def minimal_reader(path: Path) -> list[dict]:
@@ -32,15 +32,10 @@ def minimal_reader(path: Path) -> list[dict]:
     return episodes
 
 
-def test_plain_zarr_reads_what_we_wrote(tmp_path: Path) -> None:
+def test_plain_zarr_reads_what_we_wrote(tmp_path: Path, add_synthetic_episodes) -> None:
     path = tmp_path / "demos"
     with DemoWriter.open(path, attrs=store_attrs(10, 8), durable=False) as w:
-        for i in range(4):
-            meta, frames = synthetic_episode(i, 8, 10)
-            w.begin_episode(meta)
-            for f in frames:
-                w.add_frame(**f)
-            w.commit_episode()
+        add_synthetic_episodes(w, 4, 8, 10)
         # A writer holding the store open must not confuse plain readers.
         episodes = minimal_reader(path)
     # Format 2 on disk: readable by zarr 2 as well as zarr 3; numcodecs Blosc compressors.

@@ -1,0 +1,38 @@
+"""Fixtures of the collect tests."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from collect.store import DemoWriter
+from collect.synthetic import store_attrs, synthetic_episode
+
+
+def _add_episodes(w: DemoWriter, n: int, height: int, width: int) -> None:
+    for i in range(n):
+        meta, frames = synthetic_episode(i, height, width)
+        w.begin_episode(meta)
+        for f in frames:
+            w.add_frame(**f)
+        w.commit_episode()
+
+
+@pytest.fixture
+def add_synthetic_episodes() -> Callable[[DemoWriter, int, int, int], None]:
+    """``add(writer, n, height, width)``: commit ``n`` synthetic episodes to an open writer."""
+    return _add_episodes
+
+
+@pytest.fixture
+def make_synthetic_store() -> Callable[[Path, int, int, int], Path]:
+    """``make(path, n, height, width)``: a closed store of ``n`` synthetic episodes."""
+
+    def make(path: Path, n: int, height: int, width: int) -> Path:
+        with DemoWriter.open(path, attrs=store_attrs(width, height), durable=False) as w:
+            _add_episodes(w, n, height, width)
+        return path
+
+    return make
