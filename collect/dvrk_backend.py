@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from collect.protocol import Scene, Trial
+from collect.protocol import Scene, Trial, camera_attrs
 from deploy.clock import WallClock
 from deploy.dvrk_connection import DvrkConfig, DvrkConnection, crtk_value
 from deploy.interfaces import Camera, Clock, Pose
@@ -113,13 +113,7 @@ class DvrkBackend:
             affine = np.column_stack([uv[1] - uv[0], uv[2] - uv[0], uv[0]])
         return {
             "fps": self.cfg.fps,
-            "camera": {
-                "width": int(rgb.shape[1]),
-                "height": int(rgb.shape[0]),
-                "world_to_pixel": affine.tolist(),
-                "intrinsics": None,
-                "model": type(self.camera).__name__,
-            },
+            "camera": camera_attrs(rgb.shape[1], rgb.shape[0], affine, type(self.camera).__name__),
             "producer": {
                 "backend": "dvrk",
                 "arm": self.cfg.dvrk.arm,

@@ -30,6 +30,29 @@ from deploy.kit import N_PEGS
 log = logging.getLogger(__name__)
 
 
+def camera_attrs(
+    width: int, height: int, world_to_pixel: Any, model: str, **extra: Any
+) -> dict[str, Any]:
+    """The store's ``camera`` root attr, as every backend writes it (``collect.schema``
+    validates it; docs/FORMAT.md): image size, the 2x3 world(mm)->pixel affine, the camera
+    model's name, no intrinsics (a top-down camera registered by its affine), and ``extra``."""
+    return {
+        "width": int(width),
+        "height": int(height),
+        "world_to_pixel": np.asarray(world_to_pixel, dtype=float).tolist(),
+        "intrinsics": None,
+        "model": model,
+        **extra,
+    }
+
+
+def camera_affine(attrs: dict[str, Any]) -> np.ndarray | None:
+    """The 2x3 world->pixel affine of a store's root attrs (None when absent or malformed)."""
+    cam = attrs.get("camera") or {}
+    a = np.asarray(cam.get("world_to_pixel", []), dtype=float)
+    return a if a.shape == (2, 3) else None
+
+
 @dataclass(frozen=True)
 class ProtocolConfig:
     """What to record and how often."""

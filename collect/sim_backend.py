@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from collect.protocol import Scene, Trial
+from collect.protocol import Scene, Trial, camera_attrs
 
 log = logging.getLogger(__name__)
 
@@ -86,14 +86,13 @@ class SimBackend:
         h, wd = w.camera.shape
         return {
             "fps": self.fps,
-            "camera": {
-                "width": int(wd),
-                "height": int(h),
-                "world_to_pixel": np.asarray(w.camera.affine).tolist(),
-                "intrinsics": None,
-                "model": "sim2d orthographic top-down",
-                "px_per_mm": float(w.camera_model.px_per_mm),
-            },
+            "camera": camera_attrs(
+                wd,
+                h,
+                w.camera.affine,
+                "sim2d orthographic top-down",
+                px_per_mm=float(w.camera_model.px_per_mm),
+            ),  # fmt: skip
             "producer": {
                 "backend": "sim2d",
                 "instrument": self.instrument,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from collect.protocol import camera_affine
 from collect.store import DemoReader
 from deploy.trial_video import legend_bar
 
@@ -37,12 +38,6 @@ class ViewConfig:
         for name in ("columns", "max_frames", "tile_px"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-
-def _affine(reader: DemoReader) -> np.ndarray | None:
-    cam = reader.attrs.get("camera") or {}
-    a = np.asarray(cam.get("world_to_pixel", []), dtype=float)
-    return a if a.shape == (2, 3) else None
 
 
 def _to_px(affine: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -96,7 +91,7 @@ def render_episode(cfg: ViewConfig) -> dict:
     i = cfg.episode % n
     ep = reader.episode(i)
     rgb = np.asarray(ep.data["rgb"])
-    affine = _affine(reader)
+    affine = camera_affine(reader.attrs)
     paths: list[tuple[np.ndarray, tuple]] = []
     if affine is not None:
         paths.append((_to_px(affine, ep.data["encoder_xy"]), ENCODER))
