@@ -49,8 +49,10 @@ def trial_ratio(fps: float | None, seed: int = 0) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--json", default=None)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    ap.add_argument("--json", default=None, help="also write the measurements here")
     args = ap.parse_args()
     out = bench()
     out["trial_no_render"] = trial_ratio(None)

@@ -18,18 +18,20 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "deploy"))  # the regression test owns the crops
 
 from test_ivs_regression import MODEL, SIDECAR, crops_digest, reference_crops  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--data", default="data/demos_A")
-    ap.add_argument("--run", default="runs/regress_A_k4")
-    ap.add_argument("--epochs", type=int, default=6)
-    ap.add_argument("--omega", type=float, default=0.8)  # chosen on dev seeds 1000+
-    ap.add_argument("--kappa", type=int, default=4)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    ap.add_argument("--data", default="data/demos_A", help="demo store")
+    ap.add_argument("--run", default="runs/regress_A_k4", help="run directory")
+    ap.add_argument("--epochs", type=int, default=6, help="training epochs")
+    ap.add_argument("--omega", type=float, default=0.8, help="chosen on dev seeds 1000+")
+    ap.add_argument("--kappa", type=int, default=4, help="members that must agree")
     args = ap.parse_args()
     bin_ = Path(sys.executable).parent
     subprocess.run(

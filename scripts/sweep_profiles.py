@@ -44,12 +44,14 @@ def _calibrate(job: tuple[str, str, int, int]) -> tuple[str, dict]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--profiles", type=Path, required=True, help="folder with NAME.toml files")
-    ap.add_argument("--names", nargs="+", default=["A", "B", "C"])
-    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--names", nargs="+", default=["A", "B", "C"], help="profiles to sweep")
+    ap.add_argument("--trials", type=int, default=20, help="trials per cell")
     ap.add_argument("--seed", type=int, default=3000, help="development seeds only")
-    ap.add_argument("--cal-seed", type=int, default=4000)
+    ap.add_argument("--cal-seed", type=int, default=4000, help="seed of the CAL motion")
     ap.add_argument("--steps", type=int, default=1500, help="CAL training steps")
     ap.add_argument(
         "--work", type=Path, default=None, help="scratch folder (default: profiles/_sweep)"

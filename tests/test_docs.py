@@ -126,3 +126,14 @@ def test_no_citations_of_documents_outside_the_repository() -> None:
         text = (ROOT / rel).read_text(errors="replace")
         bad += [f"{rel}:{i}" for i, ln in enumerate(text.splitlines(), 1) if CITATION.search(ln)]
     assert not bad, f"cite the fact or docs/ instead: {bad}"
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "scripts").glob("*.py")))
+def test_every_script_shows_its_help(script: str) -> None:
+    import sys
+
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / script), "--help"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert p.returncode == 0 and "usage:" in p.stdout, p.stderr[-500:]
