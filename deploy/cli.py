@@ -103,6 +103,10 @@ def cmd_eval(a: argparse.Namespace) -> int:
     cfg = _eval_config(a)
     cc.check_out(a.json, "--json")
     cc.check_out(a.plot, "--plot")
+    if a.plot:
+        from .plots import pyplot
+
+        pyplot()  # no matplotlib: say so now, not after the trials
     summary, _ = evaluate(cfg, progress=not a.no_progress)
     cc.emit(summary, a.json, lambda: format_summary(summary))
     if a.plot:

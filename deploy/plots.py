@@ -11,7 +11,8 @@ from .stats import wilson_interval
 KINDS = ("pick", "place", "transfer")
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the headless backend, or an ImportError saying what to install."""
     try:
         import matplotlib
     except ImportError as e:
@@ -31,7 +32,7 @@ def plot_eval(summaries: list[dict], path: str | Path, title: str | None = None)
     """Pick, place and transfer success per evaluation cell, with 95 % Wilson intervals."""
     if not summaries:
         raise ValueError("nothing to plot")
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(6.0, 3.0 + 1.2 * len(summaries)), 4.2))
     width = 0.8 / len(summaries)
     x = np.arange(len(KINDS))
