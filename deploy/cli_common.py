@@ -51,7 +51,13 @@ class UsageError(Exception):
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the description's line breaks and appends ``(default: ...)`` to every flag."""
+    """Keeps the description's line breaks and appends ``(default: ...)`` to every flag that
+    takes a value and is not required (an on/off switch is off by default)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.required or action.nargs == 0:
+            return action.help
+        return super()._get_help_string(action)
 
 
 def version_string(prog: str) -> str:

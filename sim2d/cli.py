@@ -69,7 +69,12 @@ PROG = "ivs-sim"
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    pass
+    """As ``deploy.cli_common.HelpFormatter``: defaults on every optional flag with a value."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.required or action.nargs == 0:
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _version() -> str:
