@@ -41,10 +41,12 @@ def snapshot(instrument: str, seed: int, out: Path) -> Path:
     return out
 
 
-def bench(seconds: float = 20.0) -> dict:
-    """Physics steps per second, frame render time, and sim/wall ratio of a scripted trial."""
+def bench(progress: bool = False) -> dict:
+    """Physics steps per second and frame render time (``progress``: say each stage on stderr)."""
     w = PegWorld("A", seed=0, render=True)
     n = 20000
+    if progress:
+        print(f"bench: {n} physics steps, then 300 frames ...", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     for _ in range(n):
         w.step()
@@ -130,6 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="scene seed")
     s.add_argument("--out", type=Path, default=Path("scene.png"), help="PNG to write")
     b = add("bench", "physics and rendering speed")
+    b.add_argument("--no-progress", action="store_true", help="say nothing on stderr while it runs")
     b.add_argument(
         "--json", type=Path, default=None, metavar="PATH",
         help="also write the measurements as JSON to PATH ('-' = stdout, instead of the table)",
@@ -142,7 +145,7 @@ def _dispatch(args: argparse.Namespace) -> None:
     if args.cmd == "snapshot":
         print(snapshot(args.instrument, args.seed, args.out))
     elif args.cmd == "bench":
-        r = bench()
+        r = bench(progress=not args.no_progress)
         if args.json is not None and str(args.json) == "-":
             print(json.dumps(r, indent=2, sort_keys=True))
             return
