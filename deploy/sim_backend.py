@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
 from typing import Any
 
 from .interfaces import Camera, Clock, Robot
 
+SIM_INSTALL_HINT = "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
 
-def _sim2d():
-    try:
-        import sim2d
-    except ImportError as e:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
-        ) from e
+
+def _sim2d() -> Any:
+    """The simulator package, imported only when the sim backend is chosen."""
+    if importlib.util.find_spec("sim2d") is None:  # pragma: no cover - depends on the install
+        raise ImportError(SIM_INSTALL_HINT)
+    import sim2d
+
     return sim2d
 
 

@@ -145,16 +145,8 @@ def test_servo_holds_on_a_slow_playback_camera() -> None:
         def query(self, crop, subtask):
             return vote(np.tile([0.1, 0.0], (4, 1)), np.zeros(4), 0.7, 3)
 
-    res = run_correction(
-        Robot(),
-        cam,
-        Pol(),
-        lambda r, c: r,
-        (0, 0),
-        "pick",
-        clock=clock,
-        cfg=ServoConfig(time_limit_s=1.0),
-    )
+    cfg = ServoConfig(time_limit_s=1.0)
+    res = run_correction(Robot(), cam, Pol(), lambda r, c: r, (0, 0), "pick", clock=clock, cfg=cfg)
     assert res.faults["stale_frame"] == 5 and res.updates == 5 and Robot.moves == 5
 
 

@@ -110,6 +110,13 @@ def identity_pre(rgb: np.ndarray, center: np.ndarray) -> np.ndarray:
     return rgb
 
 
+def correct(robot, cam, pol, clock, kind: str = "pick", **cfg):
+    """``run_correction`` on the identity preprocessing, peg at (0, 0), ``ServoConfig(**cfg)``."""
+    return run_correction(
+        robot, cam, pol, identity_pre, (0, 0), kind, clock=clock, cfg=ServoConfig(**cfg)
+    )
+
+
 class GoalPolicy:
     """A perfect ensemble: steps toward GOAL from the true tip, terminates within nu."""
 
@@ -204,16 +211,7 @@ def test_config_defaults_come_from_policy_metadata() -> None:
 def test_rate_follows_config() -> None:
     clock, robot, cam = setup()
     pol = const_policy((0, 0))
-    res = run_correction(
-        robot,
-        cam,
-        pol,
-        identity_pre,
-        (0, 0),
-        "pick",
-        clock=clock,
-        cfg=ServoConfig(rate_hz=20.0, time_limit_s=1.0),
-    )
+    res = correct(robot, cam, pol, clock, "pick", rate_hz=20.0, time_limit_s=1.0)
     assert res.outcome == "timeout" and pol.queries == 20
 
 
@@ -243,15 +241,8 @@ def test_step_clip() -> None:
     assert res.distance_mm == pytest.approx(2.4)
     # step_mm larger than max_step_mm is clipped as well
     clock, robot, cam = setup()
-    res = run_correction(
-        robot,
-        cam,
-        const_policy((1.0, 0.0)),
-        identity_pre,
-        (0, 0),
-        "pick",
-        clock=clock,
-        cfg=ServoConfig(step_mm=3.0, time_limit_s=0.1),
+    res = correct(
+        robot, cam, const_policy((1.0, 0.0)), clock, "pick", step_mm=3.0, time_limit_s=0.1
     )
     assert res.step_clips == 1 and res.distance_mm == pytest.approx(1.5)
 
@@ -259,16 +250,7 @@ def test_step_clip() -> None:
 def test_timeout_is_a_recorded_failure() -> None:
     clock, robot, cam = setup()
     pol = const_policy((0.0, 0.0))  # never terminates, never moves
-    res = run_correction(
-        robot,
-        cam,
-        pol,
-        identity_pre,
-        (0, 0),
-        "place",
-        clock=clock,
-        cfg=ServoConfig(time_limit_s=2.0),
-    )
+    res = correct(robot, cam, pol, clock, "place", time_limit_s=2.0)
     assert res.outcome == "timeout" and not res.terminated
     assert res.time_s == pytest.approx(2.0) and pol.queries == 20
     assert res.updates == 0 and {t.event for t in res.trace} == {"noop"}
@@ -294,16 +276,7 @@ def test_nan_output_holds_then_recovers() -> None:
 def test_persistent_nan_ends_as_fault() -> None:
     clock, robot, cam = setup()
     pol = GoalPolicy(robot, override=lambda i: nan_output())
-    res = run_correction(
-        robot,
-        cam,
-        pol,
-        identity_pre,
-        (0, 0),
-        "pick",
-        clock=clock,
-        cfg=ServoConfig(max_consecutive_faults=4),
-    )
+    res = correct(robot, cam, pol, clock, "pick", max_consecutive_faults=4)
     assert res.outcome == "fault" and res.faults["invalid_output"] == 4
     assert robot.moves == [] and "in a row (last: invalid_output)" in (res.error or "")
 
@@ -322,16 +295,7 @@ def test_stale_frames_hold() -> None:
     cam.script = repeated
     cam.script[4] = old
     pol = const_policy((0.0, 0.0))
-    res = run_correction(
-        robot,
-        cam,
-        pol,
-        identity_pre,
-        (0, 0),
-        "pick",
-        clock=clock,
-        cfg=ServoConfig(time_limit_s=0.8),
-    )
+    res = correct(robot, cam, pol, clock, "pick", time_limit_s=0.8)
     events = [t.event for t in res.trace]
     assert events[2] == "hold:stale_frame" and events[4] == "hold:stale_frame"
     assert res.faults["stale_frame"] == 2
@@ -397,16 +361,7 @@ def test_overruns_counted_and_deadlines_skipped() -> None:
     clock, robot, _ = setup()
     cam = FakeCamera(clock, hook=lambda i: clock.advance(0.25) if i == 1 else None)
     pol = const_policy((0.0, 0.0))
-    res = run_correction(
-        robot,
-        cam,
-        pol,
-        identity_pre,
-        (0, 0),
-        "pick",
-        clock=clock,
-        cfg=ServoConfig(time_limit_s=1.0, max_frame_age_s=1.0),
-    )
+    res = correct(robot, cam, pol, clock, "pick", time_limit_s=1.0, max_frame_age_s=1.0)
     assert res.timing["overruns"] == 1
     starts = [t.t - 100.0 for t in res.trace]
     # ticks stay on the 0.1 s grid; the two deadlines the slow tick ran over are skipped
