@@ -12,11 +12,15 @@ import logging
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .interfaces import Pose
+
+if TYPE_CHECKING:
+    from .eval import EvalConfig
+    from .sim_backend import SimSession
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +99,7 @@ class CalCompensator:
         return Pose(float(q[0]), float(q[1]), target.roll)
 
 
-def make_compensator(cfg: Any, session: Any) -> CalCompensator:
+def make_compensator(cfg: EvalConfig, session: SimSession) -> CalCompensator:
     """For ``deploy.eval``: the compensator of ``cfg.calibration`` on ``session``'s robot."""
     extra = cfg.extra or {}
     ccfg = CompensatorConfig(

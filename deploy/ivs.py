@@ -3,19 +3,24 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .onnx_policy import OnnxEnsemble
 from .servo import ServoConfig, VisualServo
+from .trial import Corrector
+
+if TYPE_CHECKING:
+    from .eval import EvalConfig
+    from .sim_backend import SimSession
 
 log = logging.getLogger(__name__)
 
 _SERVO_KEYS = set(ServoConfig.__dataclass_fields__)
 
 
-def make_ivs_corrector(cfg: Any, session: Any):
+def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
     """A trial-runner corrector that runs the ensemble's visual servo on ``session``.
 
     ``cfg`` is an ``EvalConfig``: model path, ensemble size, and ``extra`` overrides
