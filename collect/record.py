@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
@@ -37,7 +37,14 @@ from collect.protocol import (
     progress_text,
     run_protocol,
 )
+from collect.schema import StoreError
 from collect.store import DemoWriter, store_size_bytes
+from deploy.camera import CameraConfig, load_camera_config, open_camera
+from deploy.interfaces import Camera, Clock
+
+if TYPE_CHECKING:
+    from collect.dvrk_backend import DvrkRecorderConfig
+    from collect.sim_backend import SimStageConfig
 
 log = logging.getLogger(__name__)
 
@@ -50,9 +57,10 @@ class SimRecordConfig:
     instrument: str = "A"  # shipped profile name or path to a profile TOML
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-    stage: Any = None  # collect.sim_backend.SimStageConfig; None = defaults
+    stage: SimStageConfig | None = None  # None = defaults
     durable: bool = False  # fsync each commit (a simulated dataset can be regenerated)
     progress: bool = True  # show a progress bar
+    allow_mixed: bool = False  # resume a store recorded with another instrument
 
 
 @dataclass(frozen=True)
@@ -67,10 +75,12 @@ class TeleopConfig:
     step_mm: float = 0.5  # sim: one key press moves this far
     view_png: Path | None = Path("ivs-view.png")  # sim: the newest frame, for any image viewer
     durable: bool = True  # human demonstrations are precious: fsync every commit
-    dvrk: Any = None  # collect.dvrk_backend.DvrkRecorderConfig; None = defaults
-    camera: str = "opencv:0"  # dvrk: "opencv:<device|url>" or "ros:<topic>"
+    dvrk: DvrkRecorderConfig | None = None  # None = defaults
+    camera: str = "opencv:0"  # dvrk: KIND:SOURCE, see deploy.camera.open_camera
     camera_config: Path | None = None  # dvrk: TOML/JSON with the camera's world->pixel affine
     realtime: bool = True  # sim: pace the simulation to the wall clock (tests turn it off)
+    allow_mixed: bool = False  # resume a store recorded with another instrument
+    dry_run: bool = False  # dvrk: record from deploy.fake_dvrk.FakeDvrk instead of the arm
 
 
 @dataclass
@@ -103,6 +113,7 @@ def record_sim(cfg: SimRecordConfig) -> dict[str, Any]:
         world, cfg.stage or SimStageConfig(), instrument=_instrument_name(cfg.instrument),
         fps=cfg.protocol.fps,
     )  # fmt: skip
+    check_instrument(cfg.out, backend.instrument, cfg.allow_mixed)
     operator = ScriptedSupervisor(cfg.supervisor)
     stats = _Stats()
     t0 = time.monotonic()
@@ -125,6 +136,25 @@ def record_sim(cfg: SimRecordConfig) -> dict[str, Any]:
     summary["progress"] = progress_text(counts, cfg.protocol)
     log.info("collection: %s", {k: v for k, v in summary.items() if k != "progress"})
     return summary
+
+
+def check_instrument(store: Path, instrument: str, allow_mixed: bool = False) -> None:
+    """Refuse to resume a store whose episodes were recorded with another instrument: a policy
+    fitted on a mix learns neither instrument's errors (pass ``allow_mixed`` to do it anyway)."""
+    if allow_mixed or not Path(store).exists():
+        return
+    from collect.store import DemoReader
+
+    try:
+        recorded = set(DemoReader(store).meta.get("instrument", []))
+    except StoreError:
+        return  # not a store yet (or damaged): DemoWriter.open decides
+    others = sorted(recorded - {instrument})
+    if others:
+        raise ValueError(
+            f"{store} holds demonstrations of instrument {', '.join(others)}, not {instrument!r}: "
+            "record into another store, or pass --allow-mixed to mix them"
+        )
 
 
 def _instrument_name(instrument: str) -> str:
@@ -164,7 +194,7 @@ def _summary(path: Path, result: SessionResult, wall_s: float) -> dict[str, Any]
 
 def record_teleop(
     cfg: TeleopConfig, keys: KeySource | None = None, out: TextIO | None = None,
-    modules: Any = None, camera: Any = None, clock: Any = None,
+    modules: Any = None, camera: Camera | None = None, clock: Clock | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Interactive collection. ``keys`` defaults to the terminal (raw mode); tests inject keys,
     and for the dVRK a fake crtk/dvrk (``modules``), camera and clock."""
@@ -191,11 +221,16 @@ def record_teleop(
             from collect.dvrk_backend import DvrkBackend, DvrkRecorderConfig
 
             dcfg = cfg.dvrk or DvrkRecorderConfig(instrument=cfg.instrument)
+            if modules is None and cfg.dry_run:
+                from deploy.fake_dvrk import FakeDvrk
+
+                modules = FakeDvrk(convention="tuple")
             cam = camera if camera is not None else stack.enter_context(_open_camera(cfg))
             backend = stack.enter_context(DvrkBackend(dcfg, cam, modules=modules, clock=clock))
             operator = ConsoleRecorder(keys, user=cfg.user, out=out)
         else:
             raise ValueError(f"unknown backend {cfg.backend!r} (sim or dvrk)")
+        check_instrument(cfg.out, backend.instrument, cfg.allow_mixed)
         with DemoWriter.open(cfg.out, attrs=backend.store_attrs(), durable=cfg.durable) as w:
 
             def started(trial: Trial, scene: Scene) -> None:
@@ -209,14 +244,7 @@ def record_teleop(
     return _summary(cfg.out, result, time.monotonic() - t0)
 
 
-def _open_camera(cfg: TeleopConfig) -> Any:
-    """The dVRK recorder's camera from ``cfg.camera`` ("opencv:0", "ros:/topic")."""
-    from deploy.camera import CameraConfig, OpenCVCamera, RosImageCamera, load_camera_config
-
+def _open_camera(cfg: TeleopConfig) -> Camera:
+    """The dVRK recorder's camera from its ``KIND:SOURCE`` spec (``deploy.camera.open_camera``)."""
     ccfg = load_camera_config(cfg.camera_config) if cfg.camera_config else CameraConfig()
-    kind, _, where = cfg.camera.partition(":")
-    if kind == "opencv":
-        return OpenCVCamera(int(where) if where.isdigit() else where, ccfg)
-    if kind == "ros":
-        return RosImageCamera(where, ccfg)
-    raise ValueError(f"camera must be 'opencv:<device>' or 'ros:<topic>', got {cfg.camera!r}")
+    return open_camera(cfg.camera, ccfg)

@@ -2,7 +2,7 @@
 camera frames and encoder poses from ``world.camera`` / ``world.robot`` (plus the true tip,
 under a simulator-only name).
 
-Scene (BRIEF section 3): the target peg, and for a pick its block; 2 to 5 of the other pegs of
+Scene (the paper's protocol, docs/CONTRACTS.md): the target peg, and for a pick its block; 2 to 5 of the other pegs of
 the same group carry blocks at random non-overlapping yaws; for a place the block is in the jaws
 with a small grasp error. The tool (at travel height, jaws across the wall it grasps or holds)
 is put at a random start within ``start_radius_mm`` of the goal by a short approach move, so the
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from collect.protocol import Scene, Trial
+from collect.protocol import Scene, Trial, camera_attrs
 
 log = logging.getLogger(__name__)
 
@@ -90,14 +90,13 @@ class SimBackend:
         h, wd = w.camera.shape
         return {
             "fps": self.fps,
-            "camera": {
-                "width": int(wd),
-                "height": int(h),
-                "world_to_pixel": np.asarray(w.camera.affine).tolist(),
-                "intrinsics": None,
-                "model": "sim2d orthographic top-down",
-                "px_per_mm": float(w.camera_model.px_per_mm),
-            },
+            "camera": camera_attrs(
+                wd,
+                h,
+                w.camera.affine,
+                "sim2d orthographic top-down",
+                px_per_mm=float(w.camera_model.px_per_mm),
+            ),  # fmt: skip
             "producer": {
                 "backend": "sim2d",
                 "instrument": self.instrument,

@@ -14,7 +14,6 @@ whose resolved servo settings exceed them refuses to start.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import threading
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from .coarse import PEGS_MM, CoarseConfig, CoarsePolicy, PickPlan
+from .dvrk import HardwareConfig
 from .onnx_policy import MAX_LAMBDA_MM, MAX_RATE_HZ, MAX_SPEED_MM_S
 from .servo import ServoConfig, VisualServo
 from .timing import CycleTimer
@@ -62,8 +62,8 @@ class SessionConfig:
     instrument: str = "A"  # sim: instrument profile name or TOML path
     sim_seed: int = 0  # sim: seed of the first scene
     realtime: bool = False  # sim: pace simulated time to the wall clock
-    #: dvrk: the hardware options (name, value) of ``deploy.dvrk.add_hardware_args``
-    hardware: tuple[tuple[str, Any], ...] = ()
+    #: dvrk: which arm and camera (``deploy.dvrk.HardwareConfig``; None: its defaults)
+    hardware: HardwareConfig | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, str) or not self.model:
@@ -317,10 +317,9 @@ def build_session(cfg: SessionConfig) -> RobotSession:
             realtime=cfg.realtime,
         )
     from .clock import WallClock
-    from .dvrk import hardware_from_args
+    from .dvrk import build_hardware
 
     clock = WallClock()
-    # deploy.dvrk builds the hardware from its own options; they travel here as plain pairs
-    robot, camera = hardware_from_args(argparse.Namespace(**dict(cfg.hardware)), clock)
+    robot, camera = build_hardware(cfg.hardware or HardwareConfig(), clock)
     robot.connect()
     return RobotSession("dvrk", robot, camera, clock, policy)

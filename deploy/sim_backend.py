@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
+from typing import Any
+
+from .interfaces import Camera, Clock, Robot
+
+SIM_INSTALL_HINT = "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
 
 
-def _sim2d():
-    try:
-        import sim2d
-    except ImportError as e:  # pragma: no cover - depends on the install
-        raise ImportError("the sim backend needs the simulator: pip install 'ivs[sim]'") from e
+def _sim2d() -> Any:
+    """The simulator package, imported only when the sim backend is chosen."""
+    if importlib.util.find_spec("sim2d") is None:  # pragma: no cover - depends on the install
+        raise ImportError(SIM_INSTALL_HINT)
+    import sim2d
+
     return sim2d
 
 
@@ -31,10 +38,10 @@ class SimReferee:
 class SimSession:
     """A world plus the pieces a trial needs, built from an instrument name or path."""
 
-    world: object
-    robot: object
-    camera: object
-    clock: object
+    world: Any  # sim2d.PegWorld (deploy does not import sim2d at module level)
+    robot: Robot
+    camera: Camera
+    clock: Clock
     referee: SimReferee
 
     @classmethod

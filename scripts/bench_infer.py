@@ -8,7 +8,8 @@ matches). PyTorch eager runs the same model in the same process as the reference
 
     python scripts/bench_infer.py [--calls 500] [--out out/bench_infer.json]
 
-Goal (issue 4): k = 4 under 10 ms p99 on one thread, k = 8 under 20 ms.
+Goal: k = 4 under 10 ms p99 on one thread, k = 8 under 20 ms (the 10 Hz loop's budget, see
+docs/DEPLOY.md).
 """
 
 from __future__ import annotations
@@ -179,11 +180,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--calls", type=int, default=500, help="timed calls per configuration (>= 500)")
     p.add_argument("--torch-calls", type=int, default=None, help="for eager (default: --calls)")
-    p.add_argument("--members", type=str, default="1,2,4,8")
-    p.add_argument("--threads", type=str, default="1,2")
+    p.add_argument("--members", type=str, default="1,2,4,8", help="ensemble sizes")
+    p.add_argument("--threads", type=str, default="1,2", help="onnxruntime thread counts")
     p.add_argument("--run", default=None, help="a trained run directory (default: random weights)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=str(ROOT / "out" / "bench_infer.json"))
+    p.add_argument("--seed", type=int, default=0, help="seed of the random weights")
+    p.add_argument("--out", default=str(ROOT / "out" / "bench_infer.json"), help="JSON to write")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     doc = bench(

@@ -48,3 +48,21 @@ def small_store_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def small_store(tmp_path: Path, small_store_template: Path) -> Path:
     """A fresh copy of `small_store_template`, free to damage."""
     return Path(shutil.copytree(small_store_template, tmp_path / "demos"))
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """A CLI run in-process configures root logging (level and handler); put it back after each
+    test so that one test's configuration never writes into another's closed capture stream."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from deploy.dvrk import add_hardware_args
+from deploy.dvrk import add_hardware_args, hardware_config_from_args
 from deploy.session import SessionConfig, build_session
 
 from .config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
@@ -67,9 +67,7 @@ def add_serve_args(
     b.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")
     b.add_argument("--instrument", default="A", help="sim: profile name or TOML path")
     b.add_argument("--sim-seed", type=int, default=0, help="sim: seed of the first scene")
-    before = {a.dest for a in parser._actions}
     add_hardware_args(parser)
-    hardware = tuple(a.dest for a in parser._actions if a.dest not in before)
     g = parser.add_argument_group("daemon")
     g.add_argument("--host", default="127.0.0.1", help="bind address (off loopback: a token)")
     g.add_argument("--port", type=int, default=8765, help="TCP port")
@@ -86,7 +84,7 @@ def add_serve_args(
         help="log threshold",
     )
     g.add_argument("--plain-logs", action="store_true", help="human-readable logs, not JSON")
-    parser.set_defaults(func=cmd_serve, session_factory=session_factory, _hardware_options=hardware)
+    parser.set_defaults(func=cmd_serve, session_factory=session_factory)
     return parser
 
 
@@ -125,7 +123,7 @@ def serve_config_from_args(args: argparse.Namespace) -> ServeConfig:
 
 def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
     """The ``SessionConfig`` for options added by ``add_serve_args``."""
-    hardware = getattr(args, "_hardware_options", ())
+    hardware = hardware_config_from_args(args) if args.backend == "dvrk" else None
     return SessionConfig(
         model=args.model,
         ensemble_size=args.ensemble_size,
@@ -135,7 +133,7 @@ def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
         backend=args.backend,
         instrument=args.instrument,
         sim_seed=args.sim_seed,
-        hardware=tuple((name, getattr(args, name)) for name in hardware),
+        hardware=hardware,
     )
 
 
