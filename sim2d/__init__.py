@@ -3,6 +3,13 @@
 A robot and a camera, nothing more clever. It imports none of the other IVS packages.
 """
 
+from .camera_profile import (
+    CameraProfile,
+    CameraProfileError,
+    load_camera_profile,
+    sample_camera_profile,
+    shipped_camera_profiles,
+)
 from .geometry import PEGS_MM
 from .profile import InstrumentProfile, ProfileError, load_profile, shipped_profiles
 from .render import CameraModel, Look
@@ -24,6 +31,8 @@ from .world import (
 __all__ = [
     "PEGS_MM",
     "BlockObs",
+    "CameraProfile",
+    "CameraProfileError",
     "BlockState",
     "CameraModel",
     "Frame",
@@ -39,6 +48,9 @@ __all__ = [
     "SimConfig",
     "SimRobot",
     "Stage",
+    "load_camera_profile",
     "load_profile",
+    "sample_camera_profile",
+    "shipped_camera_profiles",
     "shipped_profiles",
 ]

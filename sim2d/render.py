@@ -88,15 +88,53 @@ SHAFT_WIDTH_MM = 6.0
 JAW_W_MM, JAW_L_MM = 1.3, 4.2
 
 
+def mapping_scale(affine: np.ndarray) -> float:
+    """Pixels per millimetre of a 2x3 similarity mapping (with or without a reflection)."""
+    return float(math.sqrt(abs(np.linalg.det(np.asarray(affine)[:, :2]))))
+
+
+def tool_polygons(
+    x: float, y: float, roll: float, jaw: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray], np.ndarray]:
+    """The instrument's outline in board mm: tip, wrist centre, shaft, the two fingers and the
+    shaft's lit inner strip. One home for the tool's shape, shared by the RGB and depth images."""
+    tip = np.array([x, y])
+    n = np.array([math.cos(roll), math.sin(roll)])  # jaws open along n
+    t = np.array([-n[1], n[0]])
+    wrist = tip + SHAFT_DIR * 3.5
+    far = tip + SHAFT_DIR * 200.0
+    side = np.array([-SHAFT_DIR[1], SHAFT_DIR[0]]) * SHAFT_WIDTH_MM / 2
+    shaft = np.array([wrist + side, far + side, far - side, wrist - side])
+    spread = 0.7 + 2.3 * jaw
+    fingers = []
+    for sgn in (-1.0, 1.0):
+        c = tip + sgn * spread * n
+        fingers.append(
+            np.array(
+                [
+                    c + JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
+                    c - JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
+                    c - JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
+                    c + JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
+                ]
+            )
+        )
+    inner = np.array([wrist + side * 0.7, far + side * 0.7, far - side * 0.7, wrist - side * 0.7])
+    return tip, wrist, shaft, fingers, inner
+
+
 class Renderer:
     """Draws frames for one episode's ``Look``. Static parts are drawn once."""
 
-    def __init__(self, cam: CameraModel, look: Look) -> None:
+    def __init__(self, cam: CameraModel, look: Look, affine: np.ndarray | None = None) -> None:
+        """``affine``: the mount's true board->pixel mapping (``CameraProfile.true_affine``);
+        None = the nominal ``cam.affine``. The look's jitter moves the picture against it."""
         self.cam = cam
         self.look = look
-        a = cam.affine.copy()
+        a = cam.affine.copy() if affine is None else np.array(affine, dtype=float)
         a[:, 2] += np.asarray(look.jitter_px)
         self.affine = a
+        self.px_per_mm = cam.px_per_mm if affine is None else mapping_scale(a)
         self.light = np.array([math.cos(look.light_angle), math.sin(look.light_angle)])
         self._colors: dict[tuple[int, int, int], tuple[int, int, int]] = {}
         self.background = self._draw_background()
@@ -125,7 +163,7 @@ class Renderer:
         return np.round(uv * _SCALE).astype(np.int32)
 
     def r(self, mm: float) -> int:
-        return int(round(mm * self.cam.px_per_mm * _SCALE))
+        return int(round(mm * self.px_per_mm * _SCALE))
 
     def _poly(self, img: np.ndarray, pts_mm: np.ndarray, color: tuple[int, int, int]) -> None:
         cv2.fillPoly(img, [self.px(pts_mm)], color, cv2.LINE_AA, SUBPIX)
@@ -190,28 +228,8 @@ class Renderer:
     def _draw_tool(
         self, img: np.ndarray, x: float, y: float, roll: float, height: float, jaw: float
     ) -> None:
-        tip = np.array([x, y])
         lift = 3.0 + 10.0 * (1.0 - height)  # shadow offset grows with height above the board
-        n = np.array([math.cos(roll), math.sin(roll)])  # jaws open along n
-        t = np.array([-n[1], n[0]])
-        wrist = tip + SHAFT_DIR * 3.5
-        far = tip + SHAFT_DIR * 200.0
-        side = np.array([-SHAFT_DIR[1], SHAFT_DIR[0]]) * SHAFT_WIDTH_MM / 2
-        shaft = np.array([wrist + side, far + side, far - side, wrist - side])
-        spread = 0.7 + 2.3 * jaw
-        fingers = []
-        for sgn in (-1.0, 1.0):
-            c = tip + sgn * spread * n
-            fingers.append(
-                np.array(
-                    [
-                        c + JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
-                        c - JAW_W_MM / 2 * n + JAW_L_MM / 2 * t,
-                        c - JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
-                        c + JAW_W_MM / 2 * n - JAW_L_MM / 2 * t,
-                    ]
-                )
-            )
+        tip, wrist, shaft, fingers, inner = tool_polygons(x, y, roll, jaw)
         for poly in [shaft, *fingers]:  # shadows first
             self._poly(img, poly + self.light * lift, self.c(BOARD, True))
         for f in fingers:
@@ -219,9 +237,6 @@ class Renderer:
             self._poly(img, tip + (f - tip) * 0.92, self.c(JAW))
         self._circle(img, wrist, SHAFT_WIDTH_MM / 2, self.c(SHAFT_EDGE))
         self._poly(img, shaft, self.c(SHAFT_EDGE))
-        inner = np.array(
-            [wrist + side * 0.7, far + side * 0.7, far - side * 0.7, wrist - side * 0.7]
-        )
         self._poly(img, inner, self.c(SHAFT))
         self._circle(img, wrist, SHAFT_WIDTH_MM / 2 * 0.7, self.c(SHAFT))
 

@@ -16,10 +16,13 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
 from . import geometry as g
+from .camera_profile import CameraProfile, load_camera_profile
+from .depth import HeightRenderer
 from .instrument import PHYSICS_HZ, Instrument
 from .profile import InstrumentProfile, load_profile
 from .render import CameraModel, Look, Renderer
@@ -44,6 +47,7 @@ class Frame:
     rgb: np.ndarray
     t: float
     seq: int
+    height: np.ndarray | None = None  # (H, W) float32 mm above the board, NaN = no return
 
 
 @dataclass(frozen=True)
@@ -133,11 +137,17 @@ class PegWorld:
         seed: int = 0,
         config: SimConfig | None = None,
         render: bool = True,
+        camera: str | Path | CameraProfile | None = None,
+        depth: bool = False,
     ) -> None:
+        """``camera``: a camera profile (name, path or object; None = ``default``, the nominal
+        mapping). ``depth``: frames also carry a height image (costs a few ms per frame)."""
         self.profile = load_profile(instrument)
         self.config = config or SimConfig()
         self.camera_model = CameraModel()
+        self.camera_profile = load_camera_profile(camera)
         self._render_enabled = render
+        self._depth_enabled = depth
         self.robot = SimRobot(self)
         self.camera = SimCamera(self)
         self.clock = SimClock(self)
@@ -170,7 +180,22 @@ class PegWorld:
             px, py = g.PEGS_MM[peg]
             self.blocks.append(BlockState(i, float(px), float(py), float(yaw), "on_peg", peg))
         self.look = Look.sample(self.rng_camera)
-        self.renderer = Renderer(self.camera_model, self.look) if self._render_enabled else None
+        cp, cam = self.camera_profile, self.camera_model
+        if cp.brightness != 1.0 or cp.contrast != 1.0:
+            self.look = replace(
+                self.look,
+                gain=self.look.gain * cp.brightness,
+                contrast=self.look.contrast * cp.contrast,
+            )
+        mount = (
+            None if cp.is_nominal_mapping() else cp.true_affine(cam.affine, (cam.width, cam.height))
+        )
+        self.renderer = Renderer(cam, self.look, mount) if self._render_enabled else None
+        self.true_affine = (cam.affine if mount is None else mount).copy()
+        self.true_affine[:, 2] += np.asarray(self.look.jitter_px)
+        self.height_renderer = (
+            HeightRenderer(cam, self.true_affine, cp) if self._depth_enabled else None
+        )
         self.camera._invalidate()
 
     # --- stepping -----------------------------------------------------------------------------
@@ -260,6 +285,22 @@ class PegWorld:
                 )
             )
         return Perception(pegs, obs)
+
+    def render_height(self) -> np.ndarray:
+        """The height image (H, W) float32 mm for the current state (noise drawn per frame)."""
+        if self.height_renderer is None:
+            raise RuntimeError("this world was made with depth=False")
+        blocks = self.block_states()
+        sp = self.instrument.setpoint
+        tip = self.instrument.tip_xy()
+        rng = np.random.default_rng([self.seed, self._step_count, 0xDE9])
+        return self.height_renderer.render(
+            blocks=[(b.x, b.y, b.yaw, b.state) for b in blocks],
+            tip=(float(tip[0]), float(tip[1]), float(sp[2])),
+            height=self.height.value,
+            jaw=self.jaw.value,
+            rng=rng,
+        )
 
     def render(self) -> np.ndarray:
         if self.renderer is None:
@@ -381,7 +422,8 @@ class SimCamera:
         w = self._w
         seq = int(math.floor(w.t * w.config.camera_fps + 1e-9))
         if self._cache is None or self._cache.seq != seq:
-            self._cache = Frame(w.render(), seq / w.config.camera_fps, seq)
+            hmap = w.render_height() if w.height_renderer is not None else None
+            self._cache = Frame(w.render(), seq / w.config.camera_fps, seq, hmap)
         return self._cache
 
     def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
@@ -406,6 +448,10 @@ class Judge:
     def tip_pose(self) -> Pose:
         tip = self._w.instrument.tip_xy()
         return Pose(float(tip[0]), float(tip[1]), float(self._w.instrument.setpoint[2]))
+
+    def camera_affine(self) -> np.ndarray:
+        """The camera's true 2x3 board(mm)->pixel mapping this episode (mount and jitter)."""
+        return self._w.true_affine.copy()
 
     def tip_error(self) -> np.ndarray:
         """True tip minus encoder position (mm)."""
