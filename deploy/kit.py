@@ -31,3 +31,12 @@ RIGHT_PEGS = tuple(range(6, 12))
 
 GRASP_RADIUS_MM = 5.05  # grasp points: on each block wall, 5 mm from the block centre
 N_WALLS = 3  # the block is a triangular prism
+
+PEG_RADIUS_MM = 2.05  # the paper says 2.25; the kit's 3-D model says 2.05
+PEG_HEIGHT_MM = 23.5  # above the board
+# Block: a triangular prism with a round hole through its centre; at yaw 0 a corner points +y.
+BLOCK_SIDE_MM = 19.4
+BLOCK_CIRCUMRADIUS_MM = BLOCK_SIDE_MM / 3**0.5  # 11.2: centre to corner
+BLOCK_INRADIUS_MM = BLOCK_CIRCUMRADIUS_MM / 2.0  # 5.6: centre to the middle of a wall
+BLOCK_HEIGHT_MM = 15.0  # its top above the board when it rests on the board or sits on a peg
+BLOCK_HOLE_RADIUS_MM = 4.5

@@ -28,3 +28,16 @@ def test_deploy_and_collect_use_the_one_table() -> None:
     recorder_pegs = np.array(collect.dvrk_backend.DvrkRecorderConfig().pegs_mm)
     np.testing.assert_array_equal(recorder_pegs, kit.PEGS_MM)
     assert not kit.PEGS_MM.flags.writeable
+
+
+def test_block_and_peg_solids_agree() -> None:
+    for name in (
+        "PEG_RADIUS_MM",
+        "PEG_HEIGHT_MM",
+        "BLOCK_SIDE_MM",
+        "BLOCK_INRADIUS_MM",
+        "BLOCK_HEIGHT_MM",
+        "BLOCK_HOLE_RADIUS_MM",
+    ):
+        assert getattr(kit, name) == getattr(geometry, name), name
+    assert abs(kit.BLOCK_CIRCUMRADIUS_MM - geometry.BLOCK_CIRCUMRADIUS_MM) < 1e-12
