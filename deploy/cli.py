@@ -93,6 +93,8 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         model=a.model,
         ensemble_size=a.ensemble_size,
         calibration=a.calibration,
+        perception=a.perception,
+        camera=a.camera,
         extra=extra,
     )
 
@@ -166,6 +168,15 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--omega", type=float, default=None, help="termination threshold override")
     p.add_argument("--kappa", type=int, default=None, help="members that must agree override")
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
+    p.add_argument(
+        "--perception",
+        choices=["truth", "vision"],
+        default="truth",
+        help="coarse planner's view: judge poses + noise, or RGB-D localisation (docs/PERCEPTION.md)",
+    )
+    p.add_argument(
+        "--camera", default=None, help="camera profile (name or TOML) for --perception vision"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

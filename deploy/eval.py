@@ -34,6 +34,8 @@ class EvalConfig:
     model: str | None = None  # ONNX ensemble (ivs)
     ensemble_size: int | None = None  # use the first K members (ivs)
     calibration: str | None = None  # ONNX calibration model (cal)
+    perception: str = "truth"  # "truth" (judge + noise) | "vision" (deploy.perception, RGB-D)
+    camera: str | None = None  # camera profile name or TOML path (None = the nominal mount)
     probe_tip_error: bool = True  # record true tip error at the end of each approach (sim only)
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     extra: dict = field(default_factory=dict)  # policy-specific overrides
@@ -64,7 +66,13 @@ def run_one_trial(
 
     ``wrap_clock(session)`` replaces the session's clock before anything uses it (``replay``
     records the camera through ``deploy.trial_video.FrameGrabClock``); the trial is the same."""
-    session = SimSession.make(cfg.instrument, seed, render=cfg.policy == "ivs" or bool(wrap_clock))
+    session = SimSession.make(
+        cfg.instrument,
+        seed,
+        render=cfg.policy == "ivs" or bool(wrap_clock),
+        perception=cfg.perception,
+        camera=cfg.camera,
+    )
     if wrap_clock is not None:
         session.clock = wrap_clock(session)
     coarse = CoarsePolicy(session.robot, session.clock, cfg.coarse, _compensator(cfg, session))
@@ -197,7 +205,7 @@ def provenance(cfg: EvalConfig) -> dict:
         "policy": cfg.policy,
         "profile": {"name": Path(cfg.instrument).stem, "path": str(profile)},
         "seeds": [cfg.seed, cfg.seed + cfg.trials - 1] if cfg.trials else [],
-        "perception": _perception(),
+        "perception": _perception(cfg),
     }
     if profile.exists():
         out["profile"]["digest"] = file_digest(profile)
@@ -223,10 +231,15 @@ def provenance(cfg: EvalConfig) -> dict:
     return out
 
 
-def _perception() -> dict:
-    """How the coarse planner perceives the scene in the simulator (noisy RGBD localisation)."""
+def _perception(cfg: EvalConfig) -> dict:
+    """How the coarse planner perceives the scene in the simulator."""
     from sim2d.world import SimConfig
 
+    if cfg.perception == "vision":
+        from sim2d import load_camera_profile
+
+        cam = load_camera_profile(cfg.camera)  # refuses a bad profile before any trial runs
+        return {"mode": "vision", "camera": cam.name, "camera_profile": cam.to_toml()}
     c = SimConfig()
     return {
         "mode": "sim-rgbd",

@@ -441,3 +441,41 @@ class BlockTracker:
 
 def _with_id(b: SeenBlock, i: int) -> SeenBlock:
     return SeenBlock(i, b.peg_id, b.x, b.y, b.yaw, b.stale)
+
+
+class VisionPerceiver:
+    """The trial runner's ``perceive()`` from an RGB-D camera: one frame, localised, ids tracked.
+
+    ``camera.read()`` must give frames with a ``height`` image. A refused frame is retried on
+    the next ``retries`` frames (``clock`` waits one camera period between tries) before the
+    ``PerceptionError`` is raised. ``prior`` is the nominal or registered board->pixel mapping.
+    """
+
+    def __init__(
+        self,
+        camera,
+        prior: np.ndarray,
+        clock=None,
+        cfg: PerceptionConfig | None = None,
+        retries: int = 2,
+        period_s: float = 1.0 / 30.0,
+    ) -> None:
+        self.camera, self.prior, self.clock = camera, np.asarray(prior, dtype=float), clock
+        self.cfg = cfg or PerceptionConfig()
+        self.retries, self.period_s = retries, period_s
+        self.tracker = BlockTracker()
+        self.refusals: list[str] = []
+
+    def __call__(self) -> VisionObservation:
+        for attempt in range(self.retries + 1):
+            f = self.camera.read()
+            if getattr(f, "height", None) is None:
+                raise PerceptionError("the camera's frames carry no height image")
+            try:
+                return self.tracker.assign(perceive_frame(f.rgb, f.height, self.prior, self.cfg))
+            except PerceptionError as e:
+                self.refusals.append(str(e))
+                if attempt == self.retries or self.clock is None:
+                    raise
+                self.clock.sleep(self.period_s)
+        raise AssertionError("unreachable")

@@ -43,12 +43,32 @@ class SimSession:
     camera: Camera
     clock: Clock
     referee: SimReferee
+    vision: Any = None  # deploy.perception.VisionPerceiver when perception is "vision"
 
     @classmethod
-    def make(cls, instrument: str, seed: int, render: bool = True) -> SimSession:
+    def make(
+        cls,
+        instrument: str,
+        seed: int,
+        render: bool = True,
+        perception: str = "truth",
+        camera: str | None = None,
+    ) -> SimSession:
+        """``perception``: "truth" (the judge's poses plus noise, the validated default) or
+        "vision" (``deploy.perception`` on RGB-D frames through the camera profile ``camera``,
+        knowing only the nominal mapping)."""
+        if perception not in ("truth", "vision"):
+            raise ValueError(f"perception must be 'truth' or 'vision', got {perception!r}")
         s = _sim2d()
-        w = s.PegWorld(instrument, seed=seed, render=render)
-        return cls(w, w.robot, w.camera, w.clock, SimReferee(w.judge))
+        vision = perception == "vision"
+        w = s.PegWorld(instrument, seed=seed, render=render or vision, camera=camera, depth=vision)
+        session = cls(w, w.robot, w.camera, w.clock, SimReferee(w.judge))
+        if vision:
+            from .perception import VisionPerceiver
+
+            period = 1.0 / w.config.camera_fps
+            session.vision = VisionPerceiver(w.camera, w.camera.affine, w.clock, period_s=period)
+        return session
 
     def perceive(self):
-        return self.world.perceive()
+        return self.vision() if self.vision is not None else self.world.perceive()
