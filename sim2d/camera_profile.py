@@ -14,7 +14,6 @@ a pure function of the seed. See docs/PERCEPTION.md.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass
@@ -22,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .profile import ProfileError, check_field, table_toml
+
 CAMERA_DIR = Path(__file__).with_name("profiles") / "cameras"
 
 
-class CameraProfileError(ValueError):
+class CameraProfileError(ProfileError):
     """A camera profile file that cannot be used."""
 
 
@@ -61,16 +62,7 @@ class CameraProfile:
         return np.column_stack([lin, off])
 
     def to_toml(self) -> str:
-        lines = ["[camera]"]
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, str):
-                lines.append(f'{f.name} = "{v}"')
-            elif isinstance(v, tuple):
-                lines.append(f"{f.name} = [{v[0]!r}, {v[1]!r}]")
-            else:
-                lines.append(f"{f.name} = {v!r}")
-        return "\n".join(lines) + "\n"
+        return table_toml(self, "camera")
 
 
 # field -> (kind, low, high)
@@ -90,29 +82,7 @@ _REQUIRED = {"name", "description"}
 
 
 def _check(path: str, key: str, value: object) -> object:
-    kind, lo, hi = _SPEC[key]
-    where = f"{path}: [camera].{key}"
-    if kind == "str":
-        if not isinstance(value, str):
-            raise CameraProfileError(f"{where} must be a string, got {type(value).__name__}")
-        return value
-    if kind == "float":
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise CameraProfileError(f"{where} must be a number, got {value!r}")
-        v = float(value)
-        if not math.isfinite(v) or not lo <= v <= hi:
-            raise CameraProfileError(f"{where} = {v} is out of range [{lo}, {hi}]")
-        return v
-    if (
-        not isinstance(value, list)
-        or len(value) != 2
-        or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
-    ):
-        raise CameraProfileError(f"{where} must be a list of two numbers, got {value!r}")
-    v2 = (float(value[0]), float(value[1]))
-    if not all(math.isfinite(x) and lo <= x <= hi for x in v2):
-        raise CameraProfileError(f"{where} = {list(v2)} is out of range [{lo}, {hi}] per component")
-    return v2
+    return check_field(f"{path}: [camera].{key}", _SPEC[key], value, CameraProfileError)
 
 
 def parse_camera_profile(text: str, path: str = "<string>") -> CameraProfile:

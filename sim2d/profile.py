@@ -57,16 +57,21 @@ class InstrumentProfile:
         )
 
     def to_toml(self) -> str:
-        lines = ["[instrument]"]
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, str):
-                lines.append(f'{f.name} = "{v}"')
-            elif isinstance(v, tuple):
-                lines.append(f"{f.name} = [{v[0]!r}, {v[1]!r}]")
-            else:
-                lines.append(f"{f.name} = {v!r}")
-        return "\n".join(lines) + "\n"
+        return table_toml(self, "instrument")
+
+
+def table_toml(obj: object, table: str) -> str:
+    """A flat dataclass of strings, numbers and pairs as one TOML ``[table]``."""
+    lines = [f"[{table}]"]
+    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+        v = getattr(obj, f.name)
+        if isinstance(v, str):
+            lines.append(f'{f.name} = "{v}"')
+        elif isinstance(v, tuple):
+            lines.append(f"{f.name} = [{v[0]!r}, {v[1]!r}]")
+        else:
+            lines.append(f"{f.name} = {v!r}")
+    return "\n".join(lines) + "\n"
 
 
 # field -> (kind, low, high). kind: "str", "float", "vec2".
@@ -94,28 +99,35 @@ _OPTIONAL = {
 
 
 def _check(path: str, key: str, value: object) -> object:
-    kind, lo, hi = _SPEC[key]
-    where = f"{path}: [instrument].{key}"
+    return check_field(f"{path}: [instrument].{key}", _SPEC[key], value, ProfileError)
+
+
+def check_field(
+    where: str, spec: tuple[str, float, float], value: object, error: type[Exception]
+) -> object:
+    """``value`` checked against ``spec`` = (kind, low, high), kind "str", "float" or "vec2";
+    raises ``error`` with ``where`` (file and field) in its message."""
+    kind, lo, hi = spec
     if kind == "str":
         if not isinstance(value, str):
-            raise ProfileError(f"{where} must be a string, got {type(value).__name__}")
+            raise error(f"{where} must be a string, got {type(value).__name__}")
         return value
     if kind == "float":
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ProfileError(f"{where} must be a number, got {value!r}")
+            raise error(f"{where} must be a number, got {value!r}")
         v = float(value)
         if not math.isfinite(v) or not lo <= v <= hi:
-            raise ProfileError(f"{where} = {v} is out of range [{lo}, {hi}]")
+            raise error(f"{where} = {v} is out of range [{lo}, {hi}]")
         return v
     if (
         not isinstance(value, list)
         or len(value) != 2
         or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
     ):
-        raise ProfileError(f"{where} must be a list of two numbers, got {value!r}")
+        raise error(f"{where} must be a list of two numbers, got {value!r}")
     v2 = (float(value[0]), float(value[1]))
     if not all(math.isfinite(x) and lo <= x <= hi for x in v2):
-        raise ProfileError(f"{where} = {list(v2)} is out of range [{lo}, {hi}] per component")
+        raise error(f"{where} = {list(v2)} is out of range [{lo}, {hi}] per component")
     return v2
 
 

@@ -290,31 +290,24 @@ class PegWorld:
         """The height image (H, W) float32 mm for the current state (noise drawn per frame)."""
         if self.height_renderer is None:
             raise RuntimeError("this world was made with depth=False")
-        blocks = self.block_states()
-        sp = self.instrument.setpoint
-        tip = self.instrument.tip_xy()
         rng = np.random.default_rng([self.seed, self._step_count, 0xDE9])
-        return self.height_renderer.render(
-            blocks=[(b.x, b.y, b.yaw, b.state) for b in blocks],
-            tip=(float(tip[0]), float(tip[1]), float(sp[2])),
-            height=self.height.value,
-            jaw=self.jaw.value,
-            rng=rng,
-        )
+        return self.height_renderer.render(**self._scene(), rng=rng)
 
     def render(self) -> np.ndarray:
         if self.renderer is None:
             raise RuntimeError("this world was made with render=False")
-        blocks = self.block_states()
+        return self.renderer.render(**self._scene(), noise_seed=self._step_count)
+
+    def _scene(self) -> dict:
+        """What a camera sees: block poses and states, the tool's true tip, height and jaw."""
         sp = self.instrument.setpoint
         tip = self.instrument.tip_xy()
-        return self.renderer.render(
-            blocks=[(b.x, b.y, b.yaw, b.state) for b in blocks],
-            tip=(float(tip[0]), float(tip[1]), float(sp[2])),
-            height=self.height.value,
-            jaw=self.jaw.value,
-            noise_seed=self._step_count,
-        )
+        return {
+            "blocks": [(b.x, b.y, b.yaw, b.state) for b in self.block_states()],
+            "tip": (float(tip[0]), float(tip[1]), float(sp[2])),
+            "height": self.height.value,
+            "jaw": self.jaw.value,
+        }
 
 
 class SimClock:
