@@ -202,15 +202,17 @@ def locate_board(
         )
     src = np.array([kit.PEGS_MM[p] for _, p in pairs])
     dst = np.array([blobs[b] for b, _ in pairs])
-    best, best_key = np.ones(len(pairs), bool), (-1, 0.0)
-    for i in range(len(pairs)):  # two-point RANSAC: every pair is a hypothesis
-        for j in range(i + 1, len(pairs)):
-            a = fit_similarity(src[[i, j]], dst[[i, j]], hand)
-            err = np.linalg.norm(_apply(a, src) - dst, axis=1) / max(_scale(a), 1e-9)
-            inl = err < cfg.inlier_mm
-            key = (int(inl.sum()), -float(err[inl].sum()))  # most inliers, then the tightest
-            if key > best_key:
-                best, best_key = inl, key
+    # Two-point RANSAC, every pair a hypothesis, all at once in complex numbers: with
+    # z = x + i*hand*y and w = u + i*v a similarity is w = a z + b.
+    z = src[:, 0] + 1j * hand * src[:, 1]
+    w = dst[:, 0] + 1j * dst[:, 1]
+    ii, jj = np.triu_indices(len(pairs), 1)
+    a2 = (w[jj] - w[ii]) / (z[jj] - z[ii])
+    b2 = w[ii] - a2 * z[ii]
+    err = np.abs(a2[:, None] * z[None, :] + b2[:, None] - w[None, :]) / np.abs(a2)[:, None]
+    inl = err < cfg.inlier_mm
+    key = inl.sum(axis=1) * 1e6 - np.where(inl, err, 0.0).sum(axis=1)  # most, then tightest
+    best = inl[int(np.argmax(key))]
     a = fit_similarity(src[best], dst[best], hand)
     pairs = _match(blobs, a, 2.0 * cfg.inlier_mm + 0.5)  # everything that agrees with the fit
     src = np.array([kit.PEGS_MM[p] for _, p in pairs]).reshape(-1, 2)
