@@ -67,7 +67,7 @@ class PerceptionConfig:
     block_fraction: float = 0.15  # block-top share of the annulus's seen pixels: a block is there
     min_seen_fraction: float = 0.25  # below this share of seen pixels the peg is occluded
     seat_radius_mm: float = 3.0  # block centre to peg: the block sits on the peg
-    refine_iterations: int = 5
+    refine_iterations: int = 3  # moment refinements (more drift on half-hidden blocks)
 
     def __post_init__(self) -> None:
         for name in ("peg_band_mm", "block_band_mm", "peg_area_range", "annulus_mm"):
@@ -268,6 +268,7 @@ def _reference_moment() -> complex:
 
 _M3_REF = _reference_moment()
 _YAW_GRID = np.radians(np.arange(0.0, 120.0, 4.0))
+_YAW_FINE = np.radians(np.arange(-2.0, 2.01, 0.25))
 STRIDE = 2  # block fits use every second pixel in u and v
 
 
@@ -310,7 +311,15 @@ def _fit_block(d: np.ndarray, top: np.ndarray, hidden: np.ndarray, low: np.ndarr
         z = (d[keep, 0] - c[0]) + 1j * (d[keep, 1] - c[1])
         m3 = complex(np.sum(z**3))
         yaw = (math.atan2((m3 / _M3_REF).imag, (m3 / _M3_REF).real) / 3.0) % TWO_THIRDS_PI
-    return c, yaw
+    # Last, the yaw from seen pixels only (hidden ones neither help nor hurt): the template
+    # turned about the fitted centre that covers the most top and the fewest low pixels.
+    near = np.abs(_outside(d - c, yaw)) < 1.0
+    rel = (d - c)[near]
+    grid = yaw + _YAW_FINE
+    out = _outside(rel, grid) <= 0
+    score = (out & top[near]).sum(axis=1) - (out & low[near]).sum(axis=1)
+    best = np.flatnonzero(score == score.max())
+    return c, float(np.mean(grid[best])) % TWO_THIRDS_PI
 
 
 def locate_blocks(
