@@ -69,6 +69,10 @@ replay seed="60000" *args:
 bench-sim *args:
     {{py}} scripts/bench_sim.py {{args}}
 
+# RGB-D localisation against the judge on random scenes and camera mounts (seeds 60000+).
+bench-perception *args:
+    {{py}} scripts/bench_perception.py {{args}}
+
 # Preprocessing + inference latency for k = 1, 2, 4, 8.
 bench-infer *args:
     {{py}} scripts/bench_infer.py {{args}}

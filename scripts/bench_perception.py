@@ -72,6 +72,7 @@ def yaw_error_deg(a: float, b: float) -> float:
 def bench_profile(name: str, seeds: range) -> dict:
     centre, yaw, peg_err, times = [], [], [], []
     wrong, missed_hidden, missed, refused, seated = 0, 0, 0, [], 0
+    missed_at: list[str] = []
     world = None
     for seed in seeds:
         cam = sample_camera_profile(seed) if name == "drawn" else name
@@ -104,6 +105,7 @@ def bench_profile(name: str, seeds: range) -> dict:
                 missed_hidden += 1
             else:
                 missed += 1
+                missed_at.append(f"{seed}: peg {p}")
 
     def stat(v, q=None):
         if not v:
@@ -126,7 +128,9 @@ def bench_profile(name: str, seeds: range) -> dict:
         "missed": missed,
         "refused": len(refused),
         "refusals": refused[:10],
+        "missed_at": missed_at[:10],
         "ms_per_frame": 1000 * stat(times),
+        "ms_median": 1000 * stat(times, 50),
         "ms_p95": 1000 * stat(times, 95),
     }
 
@@ -167,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         ("missed", "{:>6}"),
         ("refused", "{:>6}"),
         ("ms_per_frame", "{:>6.1f}"),
+        ("ms_median", "{:>6.1f}"),
     ]
     print(" ".join(f"{c[:8]:>8}" for c, _ in cols))
     for r in rows:
