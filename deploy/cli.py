@@ -78,6 +78,8 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
     extra = {k: v for k, v in (("omega", a.omega), ("kappa", a.kappa)) if v is not None}
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
+    if a.camera and a.perception != "vision":
+        raise cc.UsageError("--camera needs --perception vision")
     if a.policy == "cal" and not a.calibration:
         raise cc.UsageError("--policy cal needs --calibration CAL.onnx")
     for name in ("model", "calibration"):

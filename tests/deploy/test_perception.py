@@ -154,3 +154,24 @@ def test_bench_script_runs(repo_root) -> None:
     res = json.loads(out.stdout)
     assert [r["profile"] for r in res["profiles"]] == ["mount_left", "drawn"]
     assert res["totals"]["wrong_peg"] == 0
+
+
+def test_eval_cli_with_vision_perception(tmp_path, capsys) -> None:
+    import json
+
+    from deploy.cli import main as deploy_main
+
+    out = tmp_path / "v.json"
+    args = ["eval", "--trials", "1", "--seed", "3002", "--workers", "1", "-q"]
+    rc = deploy_main(
+        [*args, "--perception", "vision", "--camera", "mount_left", "--json", str(out)]
+    )
+    assert rc == 0
+    s = json.loads(out.read_text())
+    assert s["provenance"]["perception"]["mode"] == "vision"
+    assert s["provenance"]["perception"]["camera"] == "mount_left"
+    assert s["transfers_attempted"] >= 6
+    assert deploy_main([*args, "--camera", "mount_left"]) == 2  # --camera without vision
+    assert "--perception vision" in capsys.readouterr().err
+    assert deploy_main([*args, "--perception", "vision", "--camera", "no_such_mount"]) == 1
+    assert "unknown camera profile" in capsys.readouterr().err
