@@ -1,7 +1,8 @@
 """Localisation bench: ``deploy.perception`` against the simulator's judge.
 
 Random trial-like scenes (3-6 blocks on random pegs, sometimes one block in the jaws in transit
-above the board, the tool often hovering over the scene), rendered as RGB-D frames through a
+above the board or one dropped beside a peg by a failed place, the tool often hovering over the
+scene), rendered as RGB-D frames through a
 camera profile's *true* mapping; the perception gets only the *nominal* one. For every profile
 it reports block centre and yaw error (mean, p95; yaw modulo 120 deg), peg error, blocks put on
 the wrong peg, seated blocks missed (hidden or not found), refused frames and the time per frame
@@ -44,9 +45,24 @@ def make_scene(world: PegWorld, seed: int) -> dict:
     n = int(r.integers(3, 7))
     pegs = [int(p) for p in r.choice(g.N_PEGS, n, replace=False)]
     world.reset(seed, blocks=g.random_block_yaws(r, pegs))
-    kind = str(r.choice(["transit", "hover", "hover_block", "away"], p=[0.3, 0.3, 0.25, 0.15]))
+    kinds = ["transit", "dropped", "hover", "hover_block", "away"]
+    kind = str(r.choice(kinds, p=[0.25, 0.15, 0.25, 0.2, 0.15]))
     lift = float(r.uniform(0.0, 0.6))  # height actuator: 0 up .. 0.6 (a held block above pegs)
-    if kind == "transit":
+    if kind == "dropped":  # a failed place: dropped 3.5-9 mm beside a free peg
+        b = world.judge.blocks()[int(r.integers(n))]
+        world.stage.teleport_tool(Pose(b.x, b.y, float(r.uniform(-1.5, 1.5))), down=True)
+        world.stage.put_in_jaws(b.block_id, (0.0, 0.0), int(r.integers(3)))
+        free = [p for p in range(g.N_PEGS) if p not in pegs]
+        peg = g.PEGS_MM[free[int(r.integers(len(free)))]]
+        a = r.uniform(0, 2 * math.pi)
+        at = peg + r.uniform(3.5, 9.0) * np.array([math.cos(a), math.sin(a)])
+        tip = world.judge.tip_pose()
+        held = world.judge.block(b.block_id)
+        to = at - np.array([held.x - tip.x, held.y - tip.y])
+        world.stage.teleport_tool(Pose(float(to[0]), float(to[1]), tip.roll), True, False)
+        world.robot.set_jaw(True)
+        world.stage.teleport_tool(Pose(float(r.uniform(5, 96)), float(r.uniform(5, 58)), 0.0))
+    elif kind == "transit":
         b = world.judge.blocks()[int(r.integers(n))]
         world.stage.teleport_tool(Pose(b.x, b.y, float(r.uniform(-1.5, 1.5))), down=True)
         world.stage.put_in_jaws(b.block_id, tuple(r.uniform(-0.5, 0.5, 2)), int(r.integers(3)))
