@@ -11,13 +11,15 @@ once the board is registered to the robot, docs/PERCEPTION.md):
    inliers, a second matching through the fit, least squares again. Blocks and the tool hide
    some pegs; at least ``min_pegs`` must agree. The fit is this frame's camera->board
    registration, so the mount's error against the prior does not reach the block poses.
-2. Blocks: for each peg, the pixels of the block-top band in an annulus around it tell whether
-   a block is there. Its yaw is searched coarsely (a triangle template over the 120 deg of
-   symmetry), then the centre and yaw are refined from the first and third complex moments of
-   the block-top pixels inside the fitted triangle; pixels hidden by something higher (the tool,
-   a held block) or without a return are filled in from the current fit, so an occluded block is
-   not pulled towards its visible part. A block whose centre is within ``seat_radius_mm`` of the
-   peg sits on it; one farther off is not reported as on that peg.
+2. Blocks: for each peg, the block-top pixels in the ring that every block sitting on it covers
+   whatever its yaw (4.7-5.5 mm from the peg: between the hole and the middle of a wall) tell
+   whether a block is there; a ring mostly hidden makes the peg *occluded*. The yaw is searched
+   coarsely (a triangle template over the 120 deg of symmetry), then centre and yaw are refined
+   from the first and third complex moments of the block-top pixels inside the fitted triangle;
+   pixels hidden by something higher (the tool, a held block) or without a return are filled in
+   from the current fit, so a half-hidden block is not pulled towards its visible part; a last
+   fine template search sets the yaw from seen pixels only. A block whose centre is within
+   ``seat_radius_mm`` of the peg sits on it; one farther off is not reported on that peg.
 3. Block ids: ``BlockTracker`` keeps them stable over a trial (see its docstring).
 
 A frame where the board is not found, or where the layout fit leaves a residual above
@@ -63,9 +65,11 @@ class PerceptionConfig:
     inlier_mm: float = 0.6  # RANSAC inlier distance
     max_residual_mm: float = 0.5  # RMS residual of the layout fit above which a frame is refused
     max_prior_shift_mm: float = 8.0  # the board may sit this far from where the prior puts it
-    annulus_mm: tuple[float, float] = (2.5, 10.0)  # where a block on a peg shows its top
-    block_fraction: float = 0.15  # block-top share of the annulus's seen pixels: a block is there
-    min_seen_fraction: float = 0.25  # below this share of seen pixels the peg is occluded
+    # The ring every block sitting on the peg covers, whatever its yaw (between the hole,
+    # 4.5 mm, and the middle of a wall, 5.6 mm): it alone says whether a block is there.
+    annulus_mm: tuple[float, float] = (4.7, 5.5)
+    block_fraction: float = 0.3  # block-top share of the ring's seen pixels: a block is there
+    min_seen_fraction: float = 0.25  # below this share of the ring seen, the peg is occluded
     seat_radius_mm: float = 3.0  # block centre to peg: the block sits on the peg
     refine_iterations: int = 3  # moment refinements (more drift on half-hidden blocks)
 

@@ -175,3 +175,23 @@ def test_eval_cli_with_vision_perception(tmp_path, capsys) -> None:
     assert "--perception vision" in capsys.readouterr().err
     assert deploy_main([*args, "--perception", "vision", "--camera", "no_such_mount"]) == 1
     assert "unknown camera profile" in capsys.readouterr().err
+
+
+def test_a_block_hidden_under_a_held_block_is_occluded_not_gone() -> None:
+    from sim2d import PegWorld, Pose, geometry
+
+    w = PegWorld("ideal", seed=4000, depth=True)
+    roll = w.judge.block(1).yaw + geometry.grasp_points(0.0, 0.0, 0.0)[1][0]
+    w.stage.teleport_tool(Pose(41.7, 31.5, roll), down=True)
+    w.stage.put_in_jaws(4, (0.0, 0.0), wall=0)  # block 4, turned like block 1, lifted ...
+    held = w.judge.block(4)
+    tip = w.judge.tip_pose()
+    over = np.array(kit.PEGS_MM[1]) - (held.x - tip.x, held.y - tip.y)
+    w.stage.teleport_tool(Pose(float(over[0]), float(over[1]), tip.roll), jaw_open=False)
+    w.height.value = w.height.target = 0.0  # ... and carried right over block 1 on peg 1
+    obs = perceive_frame(None, w.render_height(), w.camera.affine)
+    assert 1 in obs.occluded_pegs and 1 not in {b.peg_id for b in obs.blocks}
+    tr = BlockTracker()
+    tr.last = {1: SeenBlock(1, 1, 12.5, 31.5, 0.2)}
+    tr.last_frame = {1: 0}
+    assert [(b.block_id, b.stale) for b in tr.assign(obs).blocks if b.peg_id == 1] == [(1, True)]
