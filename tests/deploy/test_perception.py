@@ -195,3 +195,24 @@ def test_a_block_hidden_under_a_held_block_is_occluded_not_gone() -> None:
     tr.last = {1: SeenBlock(1, 1, 12.5, 31.5, 0.2)}
     tr.last_frame = {1: 0}
     assert [(b.block_id, b.stale) for b in tr.assign(obs).blocks if b.peg_id == 1] == [(1, True)]
+
+
+def test_vision_perception_through_a_trial() -> None:
+    from deploy.coarse import CoarsePolicy
+    from deploy.sim_backend import SimSession
+    from deploy.trial import run_trial
+
+    s = SimSession.make("ideal", 3001, render=False, perception="vision", camera="mount_right")
+    judge, seen = s.world.judge, []
+
+    def perceive():
+        obs = s.perceive()
+        for b in obs.blocks:  # every id names the block the judge has on that peg
+            if not b.stale:
+                assert judge.block(b.block_id).peg_id == b.peg_id
+        seen.append(len(obs.blocks))
+        return obs
+
+    trial = run_trial(CoarsePolicy(s.robot, s.clock), s.clock, perceive, s.referee, 3001)
+    assert len(trial.transfers) == 12 and all(t.success for t in trial.transfers)
+    assert seen[0] == 6 and not s.vision.refusals
