@@ -333,7 +333,7 @@ def locate_blocks(
     cfg = cfg or PerceptionConfig()
     lo, hi = cfg.block_band_mm
     blocks, occluded = [], []
-    r_roi = kit.BLOCK_CIRCUMRADIUS_MM + 1.5
+    r_roi = kit.BLOCK_CIRCUMRADIUS_MM + cfg.seat_radius_mm + 0.3  # an off-centre block's corners
     for peg in range(kit.N_PEGS):
         roi = _roi(fit, peg, r_roi, height.shape)
         if roi is None:

@@ -216,3 +216,14 @@ def test_vision_perception_through_a_trial() -> None:
     trial = run_trial(CoarsePolicy(s.robot, s.clock), s.clock, perceive, s.referee, 3001)
     assert len(trial.transfers) == 12 and all(t.success for t in trial.transfers)
     assert seen[0] == 6 and not s.vision.refusals
+
+
+def test_a_block_resting_off_centre_within_the_holes_clearance() -> None:
+    from sim2d import PegWorld
+
+    w = PegWorld("ideal", seed=4001, camera="mount_left", depth=True)
+    b = w.blocks[1]  # real blocks sit anywhere within the hole's 2.45 mm of clearance
+    b.x, b.y = b.x + 1.6, b.y - 1.2
+    obs = perceive_frame(None, w.render_height(), w.camera.affine)
+    seen = next(o for o in obs.blocks if o.peg_id == 1)
+    assert math.hypot(seen.x - b.x, seen.y - b.y) < 0.3 and _yaw_err(seen.yaw, b.yaw) < 1.5
