@@ -191,10 +191,10 @@ class PegWorld:
             None if cp.is_nominal_mapping() else cp.true_affine(cam.affine, (cam.width, cam.height))
         )
         self.renderer = Renderer(cam, self.look, mount) if self._render_enabled else None
-        self.true_affine = (cam.affine if mount is None else mount).copy()
-        self.true_affine[:, 2] += np.asarray(self.look.jitter_px)
+        self._true_affine = (cam.affine if mount is None else mount).copy()
+        self._true_affine[:, 2] += np.asarray(self.look.jitter_px)
         self.height_renderer = (
-            HeightRenderer(cam, self.true_affine, cp) if self._depth_enabled else None
+            HeightRenderer(cam, self._true_affine, cp) if self._depth_enabled else None
         )
         self.camera._invalidate()
 
@@ -444,7 +444,7 @@ class Judge:
 
     def camera_affine(self) -> np.ndarray:
         """The camera's true 2x3 board(mm)->pixel mapping this episode (mount and jitter)."""
-        return self._w.true_affine.copy()
+        return self._w._true_affine.copy()
 
     def tip_error(self) -> np.ndarray:
         """True tip minus encoder position (mm)."""
