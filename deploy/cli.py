@@ -67,6 +67,24 @@ def format_summary(s: dict) -> str:
                 f"omega {model['omega']:.2f}, kappa {model['kappa']}",
             )
         )
+    unc = s.get("uncertainty")
+    if unc:
+        rows.append(
+            ("uncertain (mode)", f"{unc.get('on_uncertain')}, {unc.get('uncertain_ticks')} ticks")
+        )
+        for kind in ("pick", "place"):
+            u = unc.get(kind)
+            if not u or not u["corrections"]:
+                continue
+            c = u["confusion"]
+            rows.append(
+                (
+                    f"{kind} flagged x failed",
+                    f"{u['flagged']}/{u['corrections']} flagged, {u['held']} held; "
+                    f"tp {c['tp']} fp {c['fp']} fn {c['fn']} tn {c['tn']}; "
+                    f"precision {_pct(u['precision'])}, recall {_pct(u['recall'])}",
+                )
+            )
     failed = s.get("failed_seeds")
     if failed is not None:
         shown = ", ".join(map(str, failed[:12])) + (" ..." if len(failed) > 12 else "")
@@ -74,10 +92,16 @@ def format_summary(s: dict) -> str:
     return cc.table(rows)
 
 
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.0f} %"
+
+
 def _eval_config(a: argparse.Namespace) -> EvalConfig:
     extra = {k: v for k, v in (("omega", a.omega), ("kappa", a.kappa)) if v is not None}
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
+    if getattr(a, "uncertain_ticks", 3) < 1:
+        raise cc.UsageError(f"--uncertain-ticks must be >= 1, got {a.uncertain_ticks}")
     if a.policy == "cal" and not a.calibration:
         raise cc.UsageError("--policy cal needs --calibration CAL.onnx")
     for name in ("model", "calibration"):
@@ -93,6 +117,8 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         model=a.model,
         ensemble_size=a.ensemble_size,
         calibration=a.calibration,
+        on_uncertain=getattr(a, "on_uncertain", "report"),
+        uncertain_ticks=getattr(a, "uncertain_ticks", 3),
         extra=extra,
     )
 
@@ -166,6 +192,19 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--omega", type=float, default=None, help="termination threshold override")
     p.add_argument("--kappa", type=int, default=None, help="members that must agree override")
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
+    p.add_argument(
+        "--on-uncertain",
+        choices=["hold", "report", "ignore"],
+        default="report",
+        help="the model's safety signal: hold (stop the correction as 'uncertain'), "
+        "report (only record it) or ignore",
+    )
+    p.add_argument(
+        "--uncertain-ticks",
+        type=int,
+        default=3,
+        help="consecutive uncertain ticks before --on-uncertain hold acts",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -35,6 +35,10 @@ class EvalConfig:
     ensemble_size: int | None = None  # use the first K members (ivs)
     calibration: str | None = None  # ONNX calibration model (cal)
     probe_tip_error: bool = True  # record true tip error at the end of each approach (sim only)
+    # The model's safety signal (ivs; deploy/servo.py): "hold" holds and ends the correction
+    # as "uncertain", "report" only records it, "ignore" neither.
+    on_uncertain: str = "report"
+    uncertain_ticks: int = 3  # consecutive uncertain ticks before "hold" acts
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     extra: dict = field(default_factory=dict)  # policy-specific overrides
 
@@ -134,6 +138,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
     if probes:
         summary["tip_error"] = tip_error_stats(probes)
     summary.update(correction_stats(trials))
+    if cfg.policy == "ivs":
+        summary["uncertainty"] = uncertainty_stats(trials)
+        summary["uncertainty"]["on_uncertain"] = cfg.on_uncertain
+        summary["uncertainty"]["uncertain_ticks"] = cfg.uncertain_ticks
     summary["intervals"] = rate_intervals(summary)
     summary["trial_rows"] = [trial_row(t) for t in trials]
     summary["failed_seeds"] = [r["seed"] for r in summary["trial_rows"] if r["failures"]]
@@ -217,6 +225,7 @@ def provenance(cfg: EvalConfig) -> dict:
             "k": pol.members,
             "omega": pol.omega,
             "kappa": pol.kappa,
+            "uncertainty": pol.uncertainty_summary(),
         }
     if cfg.policy == "cal" and cfg.calibration:
         out["calibration"] = {"path": str(cfg.calibration), "digest": file_digest(cfg.calibration)}
@@ -286,6 +295,41 @@ def correction_stats(trials: list[TrialResult]) -> dict:
             "mean_correction_time_s": float(np.mean([c["time_s"] for c in cs])),
             "mean_correction_distance_mm": float(np.mean([c["distance_mm"] for c in cs])),
             "correction_timeouts": int(sum(c["status"] == "timeout" for c in cs)),
+        }
+    return out
+
+
+def uncertainty_stats(trials: list[TrialResult]) -> dict:
+    """Per subtask: corrections flagged uncertain, and the flag against a failed subtask.
+
+    ``confusion`` counts corrections by (flagged, failed): ``tp`` flagged and failed, ``fp``
+    flagged and succeeded, ``fn`` not flagged and failed, ``tn`` neither. ``precision`` is the
+    fraction of flagged corrections whose subtask failed, ``recall`` the fraction of failed
+    subtasks that were flagged (None when undefined). ``held`` counts corrections ended as
+    ``uncertain`` (on_uncertain "hold"). Only subtasks with a correction count."""
+    out: dict = {}
+    for kind in ("pick", "place", "all"):
+        subs = [
+            s
+            for t in trials
+            for tr in t.transfers
+            for s in tr.subtasks
+            if s.correction and kind in ("all", s.kind)
+        ]
+        flagged = [bool(s.correction.get("uncertain")) for s in subs]
+        failed = [not s.success for s in subs]
+        tp = sum(f and x for f, x in zip(flagged, failed, strict=True))
+        fp = sum(f and not x for f, x in zip(flagged, failed, strict=True))
+        fn = sum(not f and x for f, x in zip(flagged, failed, strict=True))
+        tn = len(subs) - tp - fp - fn
+        out[kind] = {
+            "corrections": len(subs),
+            "flagged": tp + fp,
+            "failed": tp + fn,
+            "held": sum(s.correction.get("status") == "uncertain" for s in subs),
+            "confusion": {"tp": tp, "fp": fp, "fn": fn, "tn": tn},
+            "precision": tp / (tp + fp) if tp + fp else None,
+            "recall": tp / (tp + fn) if tp + fn else None,
         }
     return out
 

@@ -35,9 +35,13 @@ def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
         kappa=extra.pop("kappa", None),
     )
     servo_over = {k: v for k, v in extra.items() if k in _SERVO_KEYS}
+    servo_over.setdefault("on_uncertain", cfg.on_uncertain)
+    servo_over.setdefault("uncertain_ticks", cfg.uncertain_ticks)
     servo = VisualServo(
         policy, clock=session.clock, cfg=ServoConfig(record_trace=False, **servo_over)
     )
+    if servo.cfg.on_uncertain != "ignore" and not policy.has_uncertainty:
+        log.warning("%s carries no uncertainty thresholds: no safety signal", cfg.model)
     servo.check(session.camera.read().rgb.shape)
 
     def corrector(kind: str, peg: int, peg_xy: np.ndarray) -> dict:
@@ -51,6 +55,10 @@ def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
             "distance_mm": d["distance_mm"],
             "faults": d["faults"],
             "cycle_p50_ms": d["timing"]["cycle"]["p50_ms"],
+            "uncertain": d["uncertain"],
+            "uncertain_count": d["uncertain_count"],
+            "max_disagreement": d["max_disagreement"],
+            "max_ood": d["max_ood"],
         }
 
     return corrector

@@ -23,11 +23,13 @@ import os
 import stat
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from deploy.uncertainty import N_FEATURES, SubtaskThresholds, Uncertainty
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +58,8 @@ MAX_MEMBERS = 64
 MAX_INPUT_PX = 1024  # crop height/width
 MAX_NU_MM = 50.0
 MAX_MODEL_BYTES = 1 << 30  # a bigger file is not an IVS ensemble
+MAX_SCORE = 1e6  # an uncertainty threshold above this is no threshold
+UNCERTAINTY_VERSIONS = (1,)
 
 
 class ModelContractError(ValueError):
@@ -128,6 +132,10 @@ class EnsembleOutput:
     terminate: bool  # at least kappa members with p_term >= omega (never when not valid)
     votes: int = 0  # members with p_term >= omega
     valid: bool = True  # False if any output was NaN/Inf or a probability outside [0, 1]
+    # The safety signal (deploy/uncertainty.py); None when the model carries no thresholds.
+    disagreement: float | None = None  # members' disagreement score (None: not scored)
+    ood: float | None = None  # crop's distance from the training crops (None: not scored)
+    uncertain: bool | None = None  # a score above its fitted threshold (None: no signal)
 
 
 def vote(actions: np.ndarray, p_term: np.ndarray, omega: float, kappa: int) -> EnsembleOutput:
@@ -169,6 +177,7 @@ class EnsembleMetadata:
     git_rev: str | None = None
     created: str | None = None
     train: dict[str, Any] = field(default_factory=dict)
+    uncertainty: Uncertainty | None = None  # the safety signal's thresholds (None: no signal)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
@@ -242,6 +251,80 @@ def _parse_input(inp: Any, where: str) -> tuple[str, int, int, int]:
     return name, height, width, channels
 
 
+def _parse_matrix(value: Any, name: str, where: str, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ModelContractError(f"{where}: '{name}' must be numbers of shape {shape}") from e
+    if a.shape != shape or not np.isfinite(a).all() or np.abs(a).max(initial=0.0) > MAX_SCORE:
+        raise ModelContractError(
+            f"{where}: '{name}' must be finite numbers of shape {shape}, got shape {a.shape}"
+        )
+    return a
+
+
+def _parse_uncertainty(
+    value: Any, where: str, subtasks: Sequence[str], preprocess: Mapping[str, Any]
+) -> Uncertainty:
+    """The optional ``uncertainty`` block (docs/CONTRACTS.md): every field checked, named."""
+    u = _obj(value, "uncertainty", where)
+    version = _need(u, "version", where, "uncertainty.")
+    if isinstance(version, bool) or version not in UNCERTAINTY_VERSIONS:
+        raise ModelContractError(
+            f"{where}: uncertainty.version {version!r} is not supported "
+            f"(supported: {list(UNCERTAINTY_VERSIONS)})"
+        )
+    quantile = _float(
+        _need(u, "quantile", where, "uncertainty."), "uncertainty.quantile", where, 0.0, 1.0
+    )
+    gate = _float(
+        _need(u, "p_term_gate", where, "uncertainty."), "uncertainty.p_term_gate", where, 0.0, 1.0
+    )
+    bg = _parse_matrix(
+        _need(u, "background", where, "uncertainty."), "uncertainty.background", where, (3,)
+    )
+    if not ((bg >= 0) & (bg <= 255) & (bg == np.round(bg))).all():
+        raise ModelContractError(f"{where}: 'uncertainty.background' must be 3 integers 0..255")
+    background = (int(bg[0]), int(bg[1]), int(bg[2]))
+    pre_bg = preprocess.get("background")
+    if pre_bg is not None and [int(c) for c in pre_bg] != list(background):
+        raise ModelContractError(
+            f"{where}: 'uncertainty.background' {list(background)} is not the preprocess "
+            f"background {list(pre_bg)}"
+        )
+    per = _obj(_need(u, "subtasks", where, "uncertainty."), "uncertainty.subtasks", where)
+    out: dict[str, SubtaskThresholds] = {}
+    for name in subtasks:
+        pre = f"uncertainty.subtasks.{name}"
+        d = _obj(_need(per, name, where, "uncertainty.subtasks."), pre, where)
+        dis = _float(
+            _need(d, "disagreement_threshold", where, pre + "."),
+            pre + ".disagreement_threshold", where, 0.0, MAX_SCORE, lo_open=False,
+        )  # fmt: skip
+        ood = _float(
+            _need(d, "ood_threshold", where, pre + "."),
+            pre + ".ood_threshold", where, 0.0, MAX_SCORE, lo_open=False,
+        )  # fmt: skip
+        mean = _parse_matrix(
+            _need(d, "feature_mean", where, pre + "."), pre + ".feature_mean", where, (N_FEATURES,)
+        )
+        cov = _parse_matrix(
+            _need(d, "feature_cov", where, pre + "."),
+            pre + ".feature_cov", where, (N_FEATURES, N_FEATURES),
+        )  # fmt: skip
+        if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+            raise ModelContractError(f"{where}: '{pre}.feature_cov' is not symmetric")
+        try:
+            np.linalg.cholesky(cov)
+            inv = np.linalg.inv(cov)
+        except np.linalg.LinAlgError as e:
+            raise ModelContractError(
+                f"{where}: '{pre}.feature_cov' is not positive definite"
+            ) from e
+        out[name] = SubtaskThresholds(dis, ood, mean, inv)
+    return Uncertainty(quantile, gate, background, out, dict(u))
+
+
 def parse_metadata(
     raw: str | Mapping[str, Any],
     where: str = "model",
@@ -294,6 +377,8 @@ def parse_metadata(
         d.get("rate_hz", 10.0), "rate_hz", where, MIN_RATE_HZ, MAX_RATE_HZ, "updates per second"
     )
     train = d.get("train")
+    unc = d.get("uncertainty")
+    uncertainty = None if unc is None else _parse_uncertainty(unc, where, subtasks, preprocess)
     return EnsembleMetadata(
         format_version=int(version),
         input_name=name,
@@ -312,6 +397,7 @@ def parse_metadata(
         git_rev=_str(d.get("git_rev"), "git_rev", where),
         created=_str(d.get("created"), "created", where),
         train={} if train is None else dict(_obj(train, "train", where)),
+        uncertainty=uncertainty,
         raw=d,
     )
 
@@ -400,6 +486,12 @@ class OnnxEnsemble:
             raise ValueError(f"kappa must be in 1..{members} (members used), got {self.kappa}")
         self.threads = threads
         self._subtask_index = {name: i for i, name in enumerate(self.metadata.subtasks)}
+        if self.metadata.uncertainty is not None and members != k:
+            log.warning(
+                "%s: using %d of %d members; the disagreement thresholds were fitted on all %d, "
+                "so only the crop OOD score flags uncertainty",
+                self.path, members, k, k,
+            )  # fmt: skip
         self.warmup_ms = self._warmup(warmup)
         log.info(
             "loaded %s: %d/%d members, omega %.2f, kappa %d, lambda %.2f mm, %.1f Hz, "
@@ -459,6 +551,26 @@ class OnnxEnsemble:
             "git_rev": m.git_rev,
             "created": m.created,
             "warmup_ms": self.warmup_ms,
+            "uncertainty": self.uncertainty_summary(),
+        }
+
+    @property
+    def has_uncertainty(self) -> bool:
+        """Whether the model carries the safety signal's thresholds."""
+        return self.metadata.uncertainty is not None
+
+    def uncertainty_summary(self) -> dict[str, Any] | None:
+        """Thresholds of the safety signal (None: the model has none)."""
+        u = self.metadata.uncertainty
+        if u is None:
+            return None
+        return {
+            "quantile": u.quantile,
+            "p_term_gate": u.p_term_gate,
+            "disagreement": self.members == self.metadata.members,
+            "thresholds": {
+                k: {"disagreement": v.disagreement, "ood": v.ood} for k, v in u.subtasks.items()
+            },
         }
 
     # --- queries ---------------------------------------------------------------------------
@@ -499,7 +611,15 @@ class OnnxEnsemble:
         ):
             log.error("model output shapes %s, %s break the contract", action.shape, p_term.shape)
             return EnsembleOutput(np.zeros((0, 2)), np.zeros(0), np.zeros(2), False, 0, False)
-        return vote(action[:j, 0, :], p_term[:j, 0], self.omega, self.kappa)
+        out = vote(action[:j, 0, :], p_term[:j, 0], self.omega, self.kappa)
+        unc = self.metadata.uncertainty
+        if unc is None or not out.valid:
+            return out
+        dis, ood, flagged = unc.score(
+            self.subtasks[idx], crop, out.actions, out.p_term, self.lambda_mm,
+            use_disagreement=self.members == self.metadata.members,
+        )  # fmt: skip
+        return replace(out, disagreement=dis, ood=ood, uncertain=flagged)
 
     # --- internals ---------------------------------------------------------------------------
     def _check_graph(self, where: str) -> None:

@@ -22,7 +22,13 @@ Safety (all counted in the result, all on purpose testable):
   for that tick; ``max_consecutive_faults`` such ticks in a row end the correction as ``fault``;
 - an ``abort`` event is checked every tick (and once more right before commanding), which ends the
   correction as ``aborted``;
-- ``robot.hold()`` runs in ``finally`` whatever happens, exceptions included.
+- ``robot.hold()`` runs in ``finally`` whatever happens, exceptions included;
+- the safety signal (deploy/uncertainty.py, when the model carries it): a query whose members
+  disagree beyond the fitted threshold, or whose crop is unlike the training crops, is
+  ``uncertain``. ``on_uncertain = "hold"``: an uncertain tick neither moves nor terminates, and
+  ``uncertain_ticks`` of them in a row end the correction as ``uncertain`` (the trial runner
+  then holds, as after a fault). ``"report"``: the loop servoes as usual and only counts them;
+  ``"ignore"``: not counted.
 
 Corrections are relative to ``robot.commanded_pose()`` (the setpoint, as on the dVRK: BRIEF §6),
 never to an encoder or camera estimate.
@@ -49,7 +55,8 @@ log = logging.getLogger(__name__)
 #: (rgb uint8 (H, W, 3), center_px (2,) = (u, v)) -> crop uint8 (S, S, 3)
 PreprocessFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
-OUTCOMES = ("terminated", "timeout", "aborted", "fault")
+OUTCOMES = ("terminated", "timeout", "aborted", "fault", "uncertain")
+ON_UNCERTAIN = ("hold", "report", "ignore")
 FAULT_KINDS = ("missing_frame", "stale_frame", "invalid_output")
 
 
@@ -79,6 +86,11 @@ class ServoConfig:
     pace: float = 0.4
     min_action_mm: float = 1e-6  # a mean action shorter than this commands nothing
     record_trace: bool = True  # keep a per-tick trace in the result
+    # What an uncertain query does (the model's safety signal; no effect without one): "hold"
+    # holds on it and ends the correction as "uncertain" after uncertain_ticks in a row,
+    # "report" only counts it, "ignore" neither.
+    on_uncertain: str = "report"
+    uncertain_ticks: int = 3  # consecutive uncertain ticks before "hold" ends the correction
 
     def __post_init__(self) -> None:
         for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s", "pace"):
@@ -91,6 +103,13 @@ class ServoConfig:
                 raise ValueError(f"ServoConfig.{name} must be None or positive, got {v!r}")
         if self.max_consecutive_faults < 1:
             raise ValueError("ServoConfig.max_consecutive_faults must be >= 1")
+        if self.on_uncertain not in ON_UNCERTAIN:
+            raise ValueError(
+                f"ServoConfig.on_uncertain must be one of {ON_UNCERTAIN}, got {self.on_uncertain!r}"
+            )
+        t = self.uncertain_ticks
+        if isinstance(t, bool) or not isinstance(t, int) or t < 1:
+            raise ValueError(f"ServoConfig.uncertain_ticks must be an integer >= 1, got {t!r}")
 
     def resolve(self, policy: object) -> ServoConfig:
         """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``)."""
@@ -107,7 +126,7 @@ class Tick:
     """One control tick of a correction (kept when ``record_trace``)."""
 
     t: float  # loop clock at the start of the tick
-    event: str  # "move", "terminate", "hold:<fault kind>", "noop"
+    event: str  # "move", "terminate", "hold:<fault kind>", "hold:uncertain", "noop"
     frame_seq: int | None = None
     votes: int | None = None
     action: tuple[float, float] | None = None  # mean action (mm)
@@ -132,6 +151,11 @@ class CorrectionResult:
     config: dict[str, Any]  # the resolved ServoConfig
     trace: tuple[Tick, ...] = field(default=(), repr=False)
     error: str | None = None  # set if an exception ended it (outcome "fault")
+    # The safety signal (all zero / None when the model has none or on_uncertain is "ignore"):
+    uncertain: bool = False  # any tick flagged uncertain
+    uncertain_count: int = 0  # ticks flagged uncertain
+    max_disagreement: float | None = None  # largest disagreement score of the correction
+    max_ood: float | None = None  # largest crop OOD score of the correction
 
     @property
     def terminated(self) -> bool:
@@ -249,6 +273,10 @@ class _Correction:
         self.step_clips = 0
         self.radius_clips = 0
         self.consecutive_faults = 0
+        self.uncertain_count = 0
+        self.consecutive_uncertain = 0
+        self.max_disagreement: float | None = None
+        self.max_ood: float | None = None
         self.last_fault: str | None = None
         self.last_seq: int | None = None
         self.start = robot.commanded_pose()
@@ -315,6 +343,10 @@ class _Correction:
             config=asdict(cfg),
             trace=tuple(self.trace),
             error=error,
+            uncertain=self.uncertain_count > 0,
+            uncertain_count=self.uncertain_count,
+            max_disagreement=self.max_disagreement,
+            max_ood=self.max_ood,
         )
         log.info(
             "correction %s %s: %d updates, %.2f s, %.2f mm, faults %s, clips step %d radius %d",
@@ -346,6 +378,17 @@ class _Correction:
         if not out.valid:
             return self._hold("invalid_output", now, frame.seq)
         self.consecutive_faults = 0
+        if self._uncertain(out) and self.cfg.on_uncertain == "hold":
+            self.robot.hold()
+            self._record(Tick(now, "hold:uncertain", frame.seq, out.votes, _pair(out.mean_action)))
+            if self.consecutive_uncertain >= self.cfg.uncertain_ticks:
+                log.warning(
+                    "correction %s: %d uncertain ticks in a row; holding",
+                    self.subtask,
+                    self.consecutive_uncertain,
+                )
+                return "uncertain"
+            return None
         if out.terminate:
             self._record(Tick(now, "terminate", frame.seq, out.votes, _pair(out.mean_action)))
             return "terminated"
@@ -354,6 +397,22 @@ class _Correction:
         with self.timer.section("command"):
             self._command(out, now, frame.seq)
         return None
+
+    def _uncertain(self, out: EnsembleOutput) -> bool:
+        """Count the query's safety signal; True when it is flagged (and not ignored)."""
+        if self.cfg.on_uncertain == "ignore":
+            return False
+        for name in ("disagreement", "ood"):
+            v = getattr(out, name, None)
+            if v is not None:
+                best = getattr(self, f"max_{name}")
+                setattr(self, f"max_{name}", float(v) if best is None else max(best, float(v)))
+        if getattr(out, "uncertain", None) is not True:
+            self.consecutive_uncertain = 0
+            return False
+        self.uncertain_count += 1
+        self.consecutive_uncertain += 1
+        return True
 
     def _capture(self) -> Frame | None:
         try:

@@ -81,10 +81,18 @@ class TrialResult:
         }
 
 
+#: Correction outcomes after which the completion runs; after any other ("fault", "aborted",
+#: "uncertain", or one this runner does not know) the robot holds (fail safe).
+COMPLETES_AFTER = ("terminated", "timeout")
+
+
 def _unsafe(corr: dict | None) -> bool:
-    """A correction that faulted (NaN outputs, no frames) or was aborted: no completion.
-    A ``timeout`` still completes from where the tool is, as the coarse policy would."""
-    return corr is not None and corr.get("status") in ("fault", "aborted")
+    """A correction that faulted (NaN outputs, no frames), was aborted, or held on the model's
+    safety signal (``uncertain``): no completion. Any status this runner does not know is unsafe
+    too. A ``timeout`` still completes from where the tool is, as the coarse policy would."""
+    if corr is None:
+        return False
+    return corr.get("status") not in COMPLETES_AFTER
 
 
 def pick(
@@ -101,7 +109,7 @@ def pick(
     plan = plan_pick(block_id, b.x, b.y, b.yaw, coarse.cfg.preferred_roll)
     coarse.approach_pick(plan)
     corr = corrector("pick", peg_id, obs.pegs[peg_id]) if corrector else None
-    if _unsafe(corr):  # the visual servo faulted: hold, do not grasp blind
+    if _unsafe(corr):  # the visual servo faulted or was unsure: hold, do not grasp blind
         coarse.robot.hold()
         return SubtaskRecord("pick", block_id, peg_id, False, corr), plan
     coarse.complete_pick()

@@ -87,6 +87,17 @@ def _parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--omega", type=float, default=None, help="default termination threshold")
     e.add_argument("--kappa", type=int, default=None, help="default members that must agree")
+    e.add_argument(
+        "--uncertainty-quantile",
+        type=float,
+        default=0.99,
+        help="quantile of the held-out scores the safety signal's thresholds are set at",
+    )
+    e.add_argument(
+        "--no-uncertainty",
+        action="store_true",
+        help="write no uncertainty block (the export then needs no demo store)",
+    )
     cc.add_json(e, "the export report")
 
     c = sub.add_parser("calibrate", help="fit the CAL baseline's tip model and export it")
@@ -164,7 +175,18 @@ def cmd_fit(a: argparse.Namespace) -> int:
 def cmd_export(a: argparse.Namespace) -> int:
     from train.export import export
 
-    rep = export(a.run, a.out, reference_frames=a.reference_frames, omega=a.omega, kappa=a.kappa)
+    if not 0.0 < a.uncertainty_quantile < 1.0:
+        raise cc.UsageError(
+            f"--uncertainty-quantile must be in (0, 1), got {a.uncertainty_quantile}"
+        )
+    rep = export(
+        a.run,
+        a.out,
+        reference_frames=a.reference_frames,
+        omega=a.omega,
+        kappa=a.kappa,
+        uncertainty_quantile=None if a.no_uncertainty else a.uncertainty_quantile,
+    )
     out = {
         "out": str(rep.path),
         "members": rep.members,

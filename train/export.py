@@ -38,8 +38,11 @@ from deploy.onnx_policy import (  # the reader owns the model format
     P_TERM_OUTPUT,
     SUBTASK_INPUT,
 )
+from deploy.uncertainty import crop_features
 from train.checkpoint import atomic_write_bytes
-from train.fit import VAL_SAMPLE, load_run
+from train.dataset import load_demos
+from train.fit import VAL_SAMPLE, load_run, predict
+from train.metrics import fit_uncertainty
 from train.model import SUBTASKS, Ensemble
 
 log = logging.getLogger(__name__)
@@ -49,6 +52,8 @@ __all__ = ["ExportError", "ExportReport", "export", "export_model", "ivs_metadat
 OPSET = 17
 RATE_HZ = 10.0
 PARITY_TOL = 1e-4
+UNCERTAINTY_QUANTILE = 0.99  # the safety signal flags about 1 % of held-out frames
+P_TERM_GATE = 0.5  # disagreement counts only while the mean p_term is below this
 
 
 class ExportError(RuntimeError):
@@ -211,12 +216,17 @@ def export(
     tol: float = PARITY_TOL,
     omega: float | None = None,
     kappa: int | None = None,
+    uncertainty_quantile: float | None = UNCERTAINTY_QUANTILE,
 ) -> ExportReport:
     """Export the run in ``run_dir`` to ``out`` (ONNX), after the parity checks.
 
     ``omega`` / ``kappa`` override the run's termination rule written as the model's defaults
     (deploy may still override them); None keeps the run's (the paper's 0.7 and 3).
+    ``uncertainty_quantile`` fits the safety signal's thresholds at that quantile on the run's
+    held-out episodes (it reads the run's demo store again); None writes no ``uncertainty``.
     """
+    if uncertainty_quantile is not None and not 0.0 < uncertainty_quantile < 1.0:
+        raise ValueError(f"uncertainty_quantile must be in (0, 1), got {uncertainty_quantile}")
     if omega is not None and not 0.0 < omega <= 1.0:
         raise ValueError(f"omega must be in (0, 1], got {omega}")
     if kappa is not None and kappa < 1:
@@ -245,6 +255,8 @@ def export(
         data_fingerprint=meta["data_fingerprint"],
         train=train_info,
     )
+    if uncertainty_quantile is not None:
+        md["uncertainty"] = fit_run_uncertainty(run_dir, model, cfg, meta, uncertainty_quantile)
     proto = export_model(model, md)
     sample = load_file(str(run_dir / VAL_SAMPLE))
     image, subtask = sample["image"].numpy(), sample["subtask"].numpy()
@@ -258,3 +270,68 @@ def export(
     atomic_write_bytes(out, data)
     log.info("wrote %s (%d members, %.1f MB)", out, cfg.members, len(data) / 1e6)
     return ExportReport(out, cfg.members, ort_err, ref_err, len(image), md, len(data))
+
+
+def fit_run_uncertainty(
+    run_dir: Path, model: Ensemble, cfg: Any, meta: dict[str, Any], quantile: float
+) -> dict[str, Any]:
+    """The ``uncertainty`` metadata block (docs/CONTRACTS.md) fitted on the run's split: the
+    held-out episodes of ``split.json`` for the thresholds, the members' episodes for the
+    crop-feature distribution. Reads the run's demo store and checks its fingerprint."""
+    split_path = run_dir / "split.json"
+    if not split_path.exists():
+        raise ExportError(f"{run_dir}: no split.json to fit the uncertainty thresholds on")
+    split = json.loads(split_path.read_text())
+    data = load_demos(
+        meta["config"]["data"], cfg.preprocess, cfg.lambda_mm, cfg.nu_mm, cfg.only_accepted,
+        progress=False, skip_bad=cfg.skip_bad_episodes,
+    )  # fmt: skip
+    if data.fingerprint != meta["data_fingerprint"]:
+        raise ExportError(
+            f"{run_dir}: the demo store {meta['config']['data']} changed since training "
+            "(fingerprint); cannot fit the uncertainty thresholds on its held-out episodes"
+        )
+    pos = {e["store_index"]: i for i, e in enumerate(data.episodes)}
+    val_eps = np.array([pos[i] for i in split["val"]], dtype=np.int64)
+    train_eps = np.array(sorted({pos[i] for m in split["members"] for i in m}), dtype=np.int64)
+    val, train = data.frames_of(val_eps), data.frames_of(train_eps)
+    if not len(val):
+        raise ExportError(f"{run_dir}: the run has no held-out frames to fit uncertainty on")
+    bg = cfg.preprocess.background
+    feats = np.array([crop_features(c, bg) for c in data.crops])
+    action, p_term = predict(model, data.crops[val], data.subtask[val])
+    per = fit_uncertainty(
+        action, p_term, data.term[val], data.subtask[val], feats[val], feats[train],
+        data.subtask[train], cfg.lambda_mm, quantile, P_TERM_GATE, SUBTASKS,
+    )  # fmt: skip
+    for name, d in per.items():
+        log.info(
+            "uncertainty %s: disagreement > %.3f flags %.1f %% of held-out non-terminal frames, "
+            "ood > %.2f flags %.1f %%",
+            name,
+            d["disagreement_threshold"],
+            100 * d["fit"]["disagreement_flagged_fraction"],
+            d["ood_threshold"],
+            100 * d["fit"]["ood_flagged_fraction"],
+        )
+    return {
+        "version": 1,
+        "scores": {
+            "disagreement": "mean |a_i - mean a| / lambda + (1 - mean resultant length), "
+            "k member actions; counted while mean p_term < p_term_gate",
+            "ood": "Mahalanobis distance of crop features (per-channel mean, std of the "
+            "non-background pixels on 0..1, non-background fraction) from the training crops",
+        },
+        "quantile": quantile,
+        "p_term_gate": P_TERM_GATE,
+        "members": int(action.shape[0]),
+        "background": list(bg),
+        "fitted_on": {
+            "disagreement": "held-out (split.json val) episodes, frames with phi = 0",
+            "ood_distribution": "member training episodes",
+            "ood_threshold": "held-out (split.json val) episodes, all frames",
+            "val_episodes": len(val_eps),
+            "data_fingerprint": data.fingerprint,
+        },
+        "subtasks": per,
+    }

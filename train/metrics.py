@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["angle_error_deg", "binary_scores", "ensemble_terminate", "evaluate"]
+__all__ = ["angle_error_deg", "binary_scores", "ensemble_terminate", "evaluate", "fit_uncertainty"]
 
 
 def angle_error_deg(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -127,3 +127,72 @@ def evaluate(
         "ensemble": ens,
         "ensemble_by_subtask": per_subtask,
     }
+
+
+def fit_uncertainty(
+    action: np.ndarray,
+    p_term: np.ndarray,
+    labels_term: np.ndarray,
+    subtask: np.ndarray,
+    val_features: np.ndarray,
+    train_features: np.ndarray,
+    train_subtask: np.ndarray,
+    lambda_mm: float,
+    quantile: float = 0.99,
+    p_term_gate: float = 0.5,
+    subtask_names: tuple[str, ...] = ("pick", "place"),
+) -> dict[str, Any]:
+    """The thresholds of the safety signal (``deploy.uncertainty``), per subtask.
+
+    Disagreement: the ``quantile`` of the score over the held-out frames whose label is not
+    terminal. OOD: crop-feature mean and covariance of the training frames, threshold the
+    ``quantile`` of the Mahalanobis distance over all held-out frames. Also reports the
+    fraction of held-out frames each threshold flags (about ``1 - quantile`` by construction).
+
+    Args:
+        action, p_term: (K, N, 2), (K, N) member outputs on the N held-out frames.
+        labels_term, subtask, val_features: (N,), (N,), (N, 7) of the held-out frames.
+        train_features, train_subtask: (M, 7), (M,) of the training frames.
+    """
+    from deploy.uncertainty import disagreement_batch, fit_feature_stats, ood
+
+    if not 0.0 < quantile < 1.0:
+        raise ValueError(f"quantile must be in (0, 1), got {quantile}")
+    term = np.asarray(labels_term) >= 0.5
+    dis = disagreement_batch(action, lambda_mm)
+    out: dict[str, Any] = {}
+    for s, name in enumerate(subtask_names):
+        val = subtask == s
+        fit = (
+            (train_subtask == s)
+            if (train_subtask == s).sum() > 1
+            else np.ones(len(train_subtask), bool)
+        )
+        if not val.any():
+            raise ValueError(f"no held-out {name} frames to fit the uncertainty thresholds on")
+        mean, cov = fit_feature_stats(train_features[fit])
+        inv = np.linalg.inv(cov)
+        o = np.array([ood(f, mean, inv) for f in val_features[val]])
+        nonterm = dis[val & ~term]
+        d_thr = float(np.quantile(nonterm, quantile)) if nonterm.size else float(dis[val].max())
+        o_thr = float(np.quantile(o, quantile))
+        gated = val & (p_term.mean(axis=0) < p_term_gate)
+        out[name] = {
+            "disagreement_threshold": d_thr,
+            "ood_threshold": o_thr,
+            "feature_mean": mean.tolist(),
+            "feature_cov": cov.tolist(),
+            "fit": {
+                "val_frames": int(val.sum()),
+                "val_nonterminal_frames": int(nonterm.size),
+                "train_frames": int(fit.sum()),
+                "disagreement_flagged_fraction": float(np.mean(nonterm > d_thr))
+                if nonterm.size
+                else 0.0,
+                "disagreement_flagged_fraction_gated": float(np.mean(dis[gated] > d_thr))
+                if gated.any()
+                else 0.0,
+                "ood_flagged_fraction": float(np.mean(o > o_thr)),
+            },
+        }
+    return out
