@@ -146,7 +146,8 @@ def fit_uncertainty(
 
     Disagreement: the ``quantile`` of the score over the held-out frames whose label is not
     terminal. OOD: crop-feature mean and covariance of the training frames, threshold the
-    ``quantile`` of the Mahalanobis distance over all held-out frames. Also reports the
+    ``quantile`` of the Mahalanobis distance over all held-out frames (numpy's "higher" method:
+    a score of the sample, so at most ``1 - quantile`` of them exceed it). Also reports the
     fraction of held-out frames each threshold flags (about ``1 - quantile`` by construction).
 
     Args:
@@ -174,8 +175,12 @@ def fit_uncertainty(
         inv = np.linalg.inv(cov)
         o = np.array([ood(f, mean, inv) for f in val_features[val]])
         nonterm = dis[val & ~term]
-        d_thr = float(np.quantile(nonterm, quantile)) if nonterm.size else float(dis[val].max())
-        o_thr = float(np.quantile(o, quantile))
+        d_thr = (
+            float(np.quantile(nonterm, quantile, method="higher"))
+            if nonterm.size
+            else float(dis[val].max())
+        )
+        o_thr = float(np.quantile(o, quantile, method="higher"))
         gated = val & (p_term.mean(axis=0) < p_term_gate)
         out[name] = {
             "disagreement_threshold": d_thr,
@@ -183,6 +188,9 @@ def fit_uncertainty(
             "feature_mean": mean.tolist(),
             "feature_cov": cov.tolist(),
             "fit": {
+                # the frames the disagreement threshold is the quantile of; with no non-terminal
+                # held-out frame it is the largest score on all of them
+                "disagreement_basis": "non-terminal" if nonterm.size else "all (max)",
                 "val_frames": int(val.sum()),
                 "val_nonterminal_frames": int(nonterm.size),
                 "train_frames": int(fit.sum()),

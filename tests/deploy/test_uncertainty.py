@@ -278,3 +278,27 @@ def test_eval_confusion_counts_scripted_records() -> None:
     assert u["all"]["corrections"] == 8 and u["all"]["confusion"]["tp"] == 3
     empty = uncertainty_stats([TrialResult(0, [], 0.0)])["pick"]
     assert empty["precision"] is None and empty["recall"] is None
+
+
+def test_eval_flags_and_table(capsys) -> None:
+    import deploy.cli
+
+    assert deploy.cli.main(["eval", "--uncertain-ticks", "0", "--trials", "1"]) == 2
+    assert "--uncertain-ticks" in capsys.readouterr().err
+    a = deploy.cli.build_parser().parse_args(
+        ["eval", "--policy", "ivs", "--model", __file__, "--on-uncertain", "hold"]
+    )
+    cfg = deploy.cli._eval_config(a)
+    assert cfg.on_uncertain == "hold" and cfg.uncertain_ticks == 3
+    sub = [_sub("pick", False, True, "uncertain"), _sub("place", True, False)]
+    transfers = [TransferRecord(0, 0, 6, False, None, 1.0, sub)]
+    u = uncertainty_stats([TrialResult(0, transfers, 1.0)])
+    u.update(on_uncertain="hold", uncertain_ticks=3)
+    summary = {
+        "policy": "ivs", "instrument": "A", "trials": 1, "seed": 0, "mean_transfer_time_s": 0.0,
+        "sim_time_s": 1.0, "wall_time_s": 1.0, "uncertainty": u,
+        **{f"{k}s_{w}": 0 for k in ("pick", "place", "transfer") for w in ("succeeded", "attempted")},
+    }  # fmt: skip
+    table = deploy.cli.format_summary(summary)
+    assert "pick flagged x failed" in table and "1/1 flagged, 1 held" in table
+    assert "precision 100 %, recall 100 %" in table and "hold, 3 ticks" in table

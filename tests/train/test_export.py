@@ -160,3 +160,37 @@ def test_deploy_loads_the_exported_file(onnx_path: Path) -> None:
     crop = np.zeros((32, 32, 3), np.uint8)
     out = ens.query(crop, "place")
     assert out.actions.shape == (3, 2) and out.p_term.shape == (3,) and out.valid
+
+
+def test_uncertainty_block_is_fitted_on_held_out_episodes(
+    run: tuple[Path, Path], onnx_path: Path
+) -> None:
+    from deploy.onnx_policy import OnnxEnsemble
+
+    store, run_dir = run
+    md = _meta(onnx_path)
+    u = md["uncertainty"]
+    split = json.loads((run_dir / "split.json").read_text())
+    assert u["version"] == 1 and u["quantile"] == 0.99 and u["members"] == 3
+    assert u["fitted_on"]["val_episodes"] == len(split["val"])
+    assert u["fitted_on"]["data_fingerprint"] == DemoReader(store).fingerprint()
+    for name in ("pick", "place"):
+        d = u["subtasks"][name]
+        n = d["fit"]["val_nonterminal_frames"]
+        assert d["fit"]["disagreement_basis"] == ("non-terminal" if n else "all (max)")
+        assert d["fit"]["disagreement_flagged_fraction"] <= 0.01 + 1 / max(n, 1)
+        assert d["disagreement_threshold"] >= 0 and d["ood_threshold"] >= 0
+    pol = OnnxEnsemble(onnx_path, warmup=0)  # the deploy side reads and validates it
+    assert pol.has_uncertainty
+    th = pol.uncertainty_summary()["thresholds"]
+    assert th["place"]["ood"] == u["subtasks"]["place"]["ood_threshold"]
+    out = pol.query(np.zeros((32, 32, 3), np.uint8), "place")
+    assert out.disagreement is not None and out.ood is not None and out.uncertain is not None
+
+
+def test_export_without_uncertainty(run: tuple[Path, Path], tmp_path: Path) -> None:
+    _, run_dir = run
+    out = tmp_path / "plain.onnx"
+    assert main(["export", "--run", str(run_dir), "--out", str(out), "--reference-frames", "0",
+                 "--no-uncertainty"]) == 0  # fmt: skip
+    assert "uncertainty" not in _meta(out)
