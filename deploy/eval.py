@@ -15,6 +15,7 @@ import numpy as np
 
 from .coarse import CoarseConfig, CoarsePolicy
 from .interfaces import Clock
+from .servo import ON_UNCERTAIN
 from .sim_backend import SimSession
 from .stats import rate_with_interval
 from .trial import TrialResult, run_trial, summarize
@@ -41,6 +42,15 @@ class EvalConfig:
     uncertain_ticks: int = 3  # consecutive uncertain ticks before "hold" acts
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     extra: dict = field(default_factory=dict)  # policy-specific overrides
+
+    def __post_init__(self) -> None:
+        if self.on_uncertain not in ON_UNCERTAIN:
+            raise ValueError(
+                f"EvalConfig.on_uncertain must be one of {ON_UNCERTAIN}, got {self.on_uncertain!r}"
+            )
+        t = self.uncertain_ticks
+        if isinstance(t, bool) or not isinstance(t, int) or t < 1:
+            raise ValueError(f"EvalConfig.uncertain_ticks must be an integer >= 1, got {t!r}")
 
 
 def _make_corrector(cfg: EvalConfig, session: SimSession) -> Callable | None:

@@ -302,3 +302,12 @@ def test_eval_flags_and_table(capsys) -> None:
     table = deploy.cli.format_summary(summary)
     assert "pick flagged x failed" in table and "1/1 flagged, 1 held" in table
     assert "precision 100 %, recall 100 %" in table and "hold, 3 ticks" in table
+
+
+def test_eval_config_validates_the_mode() -> None:
+    from deploy.eval import EvalConfig
+
+    with pytest.raises(ValueError, match="on_uncertain"):
+        EvalConfig(on_uncertain="hlod")
+    with pytest.raises(ValueError, match="uncertain_ticks"):
+        EvalConfig(uncertain_ticks=0)
