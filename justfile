@@ -77,6 +77,12 @@ bench-infer *args:
 calibrate-report *args:
     {{py}} scripts/uncal_report.py --trials 50 --seed 70000 {{args}}
 
+# The safety signal: precision / recall of the uncertain flag at predicting a failed correction
+# ("report" mode) and the transfers "hold" mode costs, on A, B, C and drawn instruments. It picks
+# the on_uncertain default, so it runs on development seeds (1000-49999), not reporting seeds.
+uncertainty-report *args:
+    {{py}} scripts/uncertainty_report.py {{model}} --instruments A B C lnd_1to2x --draws 8 --trials 20 --seed 20000 --json out/uncertainty_report.json {{args}}
+
 snapshot:
     {{bin}}/ivs-sim snapshot --instrument A --seed 0 --out docs/scene.png
 
