@@ -67,11 +67,33 @@ def format_summary(s: dict) -> str:
                 f"omega {model['omega']:.2f}, kappa {model['kappa']}",
             )
         )
+    unc = s.get("uncertainty")
+    if unc:
+        rows.append(
+            ("uncertain (mode)", f"{unc.get('on_uncertain')}, {unc.get('uncertain_ticks')} ticks")
+        )
+        for kind in ("pick", "place"):
+            u = unc.get(kind)
+            if not u or not u["corrections"]:
+                continue
+            c = u["confusion"]
+            rows.append(
+                (
+                    f"{kind} flagged x failed",
+                    f"{u['flagged']}/{u['corrections']} flagged, {u['held']} held; "
+                    f"tp {c['tp']} fp {c['fp']} fn {c['fn']} tn {c['tn']}; "
+                    f"precision {_pct(u['precision'])}, recall {_pct(u['recall'])}",
+                )
+            )
     failed = s.get("failed_seeds")
     if failed is not None:
         shown = ", ".join(map(str, failed[:12])) + (" ..." if len(failed) > 12 else "")
         rows.append(("seeds with a failure", f"{len(failed)}: {shown}" if failed else "none"))
     return cc.table(rows)
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.0f} %"
 
 
 def _eval_config(a: argparse.Namespace) -> EvalConfig:
@@ -80,6 +102,8 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":
         raise cc.UsageError("--camera needs --perception vision")
+    if getattr(a, "uncertain_ticks", 3) < 1:
+        raise cc.UsageError(f"--uncertain-ticks must be >= 1, got {a.uncertain_ticks}")
     if a.policy == "cal" and not a.calibration:
         raise cc.UsageError("--policy cal needs --calibration CAL.onnx")
     for name in ("model", "calibration"):
@@ -97,6 +121,8 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         calibration=a.calibration,
         perception=a.perception,
         camera=a.camera,
+        on_uncertain=getattr(a, "on_uncertain", "report"),
+        uncertain_ticks=getattr(a, "uncertain_ticks", 3),
         extra=extra,
     )
 
@@ -178,6 +204,19 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--camera", default=None, help="camera profile (name or TOML) for --perception vision"
+    )
+    p.add_argument(
+        "--on-uncertain",
+        choices=["hold", "report", "ignore"],
+        default="report",
+        help="the model's safety signal: hold (stop the correction as 'uncertain'), "
+        "report (only record it) or ignore",
+    )
+    p.add_argument(
+        "--uncertain-ticks",
+        type=int,
+        default=3,
+        help="consecutive uncertain ticks before --on-uncertain hold acts",
     )
 
 
