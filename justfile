@@ -4,7 +4,7 @@ set shell := ["bash", "-euo", "pipefail", "-c"]
 
 py := ".venv/bin/python"
 bin := ".venv/bin"
-# The validated pipeline: demos (seed 100) -> k = 4 fit (seed 4) -> export (omega 0.9, kappa 4),
+# The validated pipeline: demos (seed 100) -> k = 4 fit (seed 4) -> export (its defaults: omega 0.9, kappa 4),
 # the same recipe as the k = 4 model `just reproduce` trains into out/reproduce/.
 store := "data/demos_A"
 run := "runs/ivs_A_k4"
@@ -49,7 +49,7 @@ train *args:
 
 # Export the trained run to the model eval-ivs and serve read.
 export *args:
-    {{bin}}/ivs-train export --run {{run}} --out {{model}} --omega 0.9 --kappa 4 {{args}}
+    {{bin}}/ivs-train export --run {{run}} --out {{model}} {{args}}
 
 # Uncalibrated baseline on one instrument (UNCAL reporting seeds start at 70000).
 eval-uncal instrument="A" *args:

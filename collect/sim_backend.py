@@ -29,10 +29,11 @@ class SimStageConfig:
     """How the simulator stages a trial."""
 
     start_radius_mm: float = 5.0  # the start is uniform in a disc of this radius about the goal
-    # True: the disc is centred where the encoders place the goal, as on the robot, where the
-    # operator is started near the goal without a calibration; the true start error then adds
-    # the instrument's own error (2-3 mm). False: centred on the true goal.
-    start_about_encoder_goal: bool = True
+    # True: the disc is centred where the encoders place the goal (the true start error then
+    # adds the instrument's own 2-3 mm). False (default): centred on the true goal. On
+    # development seeds the True variant trained a model no better on A/B/C or on drawn
+    # instruments (docs/WORLD.md), so the default keeps the demos the paper describes.
+    start_about_encoder_goal: bool = False
     approach_mm: float = 8.0  # length of the approach move that ends at the start
     approach_speed_mm_s: float = 15.0
     settle_s: float = 0.2  # wait after the approach before recording

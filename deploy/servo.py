@@ -74,8 +74,8 @@ class ServoConfig:
     step_mm: float | None = None  # lambda, length of one corrective step (None: metadata, 1 mm)
     normalize_step: bool = True  # True: step = step_mm * unit(mean action); False: mean action
     max_step_mm: float = 1.5  # hard clip on one step's length
-    radius_mm: float = 6.0  # never command farther than this from the approach point
-    time_limit_s: float = 4.0  # no termination by then -> outcome "timeout"
+    radius_mm: float = 10.0  # never command farther than this from the approach point
+    time_limit_s: float = 8.0  # no termination by then -> outcome "timeout"
     max_frame_age_s: float = 0.25  # frames older than this (on the loop's clock) are stale
     max_consecutive_faults: int = 10  # this many hold ticks in a row -> outcome "fault"
     speed_mm_s: float | None = None  # move speed (None: pace * step_mm * rate_hz)

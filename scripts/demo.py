@@ -66,19 +66,8 @@ def main() -> int:
         "--epochs",
         str(args.epochs),
     )
-    # The termination rule chosen on development seeds for the simulator (see README).
-    run(
-        str(BIN / "ivs-train"),
-        "export",
-        "--run",
-        str(run_dir),
-        "--out",
-        str(model),
-        "--omega",
-        "0.9",
-        "--kappa",
-        "4",
-    )
+    # Export with its defaults: the termination rule validated on development seeds (README).
+    run(str(BIN / "ivs-train"), "export", "--run", str(run_dir), "--out", str(model))
     rows = []
     for inst in ("A", "B", "C"):
         res = {}

@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--data", default="data/demos_A", help="demo store")
     ap.add_argument("--run", default="runs/regress_A_k4", help="run directory")
     ap.add_argument("--epochs", type=int, default=6, help="training epochs")
-    ap.add_argument("--omega", type=float, default=0.8, help="chosen on dev seeds 1000+")
+    ap.add_argument("--omega", type=float, default=0.9, help="termination threshold (as FitConfig)")
     ap.add_argument("--kappa", type=int, default=4, help="members that must agree")
     args = ap.parse_args()
     bin_ = Path(sys.executable).parent

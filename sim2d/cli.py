@@ -3,6 +3,7 @@
   ivs-sim snapshot --instrument A --seed 0 --out scene.png
   ivs-sim bench [--json PATH]
   ivs-sim profiles
+  ivs-sim sample-profiles lnd_1to2x --n 20 --seed 61000 --out instruments/
 
 Options follow the convention of all four tools (docs/CLI.md). sim2d imports none of our other
 packages, so the few lines of that convention it needs are written out here (``_run``,
@@ -24,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .distribution import DIST_DIR, load_distribution, write_draws
 from .profile import load_profile, shipped_profiles
 from .world import PegWorld, Pose
 
@@ -137,7 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", type=Path, default=None, metavar="PATH",
         help="also write the measurements as JSON to PATH ('-' = stdout, instead of the table)",
     )  # fmt: skip
-    add("profiles", "list the shipped instrument profiles")
+    add("profiles", "list the shipped instrument profiles and distributions")
+    d = add("sample-profiles", "draw instruments from a distribution and write them as profiles")
+    d.add_argument("distribution", help="shipped distribution name or TOML path (docs/WORLD.md)")
+    d.add_argument("--n", type=int, default=20, help="how many instruments to draw")
+    d.add_argument("--seed", type=int, default=0, help="draw seed (draw i of seed S is fixed)")
+    d.add_argument("--out", type=Path, required=True, help="folder for the profile TOML files")
     return ap
 
 
@@ -159,6 +166,14 @@ def _dispatch(args: argparse.Namespace) -> None:
     elif args.cmd == "profiles":
         for name in shipped_profiles():
             print(f"{name:6s} {load_profile(name).description}")
+        for path in sorted(DIST_DIR.glob("*.toml")):
+            print(f"{path.stem:6s} (distribution) {load_distribution(path).description}")
+    elif args.cmd == "sample-profiles":
+        if args.n < 1:
+            raise ValueError(f"--n must be >= 1, got {args.n}")
+        dist = load_distribution(args.distribution)
+        for path in write_draws(dist, args.seed, args.n, args.out):
+            print(path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,9 +6,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
-import shutil
 from pathlib import Path
 
 import pytest
@@ -27,27 +24,6 @@ def repo_root() -> Path:
 def assets_dir() -> Path:
     """``tests/assets``: the committed regression model and its crops digest."""
     return ASSETS
-
-
-SMALL_STORE_HW = (12, 16)
-"""Frame size (height, width) of the `small_store` fixture's synthetic episodes."""
-
-
-@pytest.fixture(scope="session")
-def small_store_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A demo store of synthetic episodes 0..4 (``collect.synthetic``); never modify it."""
-    from collect.synthetic import write_synthetic
-
-    path = tmp_path_factory.mktemp("small_store") / "demos"
-    with contextlib.redirect_stdout(io.StringIO()):  # it prints a line per commit
-        write_synthetic(str(path), 5, height=SMALL_STORE_HW[0], width=SMALL_STORE_HW[1])
-    return path
-
-
-@pytest.fixture
-def small_store(tmp_path: Path, small_store_template: Path) -> Path:
-    """A fresh copy of `small_store_template`, free to damage."""
-    return Path(shutil.copytree(small_store_template, tmp_path / "demos"))
 
 
 @pytest.fixture(autouse=True)

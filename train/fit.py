@@ -84,8 +84,11 @@ class FitConfig:
     member_fraction: float = 5 / 6  # fraction of the remaining trajectories each member draws
     lambda_mm: float = LAMBDA_MM  # action length (mm)
     nu_mm: float = NU_MM  # termination radius (mm)
-    omega: float = 0.7  # member termination threshold (metrics, exported default)
-    kappa: int = 3  # members that must agree to terminate (metrics, exported default)
+    # Termination rule (metrics, exported default). The paper's 0.7 / 3 of 4 stops corrections
+    # early in the simulator (development seeds: 84.9-95.2 % transfers against 98.7-100 % with
+    # 0.9 / 4; docs/WORLD.md), so the validated default asks every member to be sure.
+    omega: float = 0.9  # member termination threshold
+    kappa: int = 4  # members that must agree to terminate (capped at k)
     only_accepted: bool = True  # skip episodes the operator rejected
     skip_bad_episodes: bool = False  # leave out episodes the store's reader refuses, else stop
     max_steps_per_epoch: int | None = None  # cap on steps per epoch (tests, smoke runs)

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 #: ``SessionConfig -> session``: builds the loaded, connected session.
 SessionFactory = Callable[[SessionConfig], Session]
-PROG = "ivs-deploy serve"
+PROG = "ivs-deploy"
 
 
 def add_serve_args(
@@ -138,7 +138,7 @@ def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
 
 
 def _fail(message: str, code: int) -> int:
-    print(f"{PROG}: {message}", file=sys.stderr)
+    print(f"{PROG}: error: {message}", file=sys.stderr)
     return code
 
 

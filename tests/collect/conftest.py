@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from store_sizes import SMALL_STORE_HW
 
 from collect.store import DemoWriter
 from collect.synthetic import store_attrs, synthetic_episode
@@ -36,3 +40,20 @@ def make_synthetic_store() -> Callable[[Path, int, int, int], Path]:
         return path
 
     return make
+
+
+@pytest.fixture(scope="session")
+def small_store_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A demo store of synthetic episodes 0..4 (``collect.synthetic``); never modify it."""
+    from collect.synthetic import write_synthetic
+
+    path = tmp_path_factory.mktemp("small_store") / "demos"
+    with contextlib.redirect_stdout(io.StringIO()):  # it prints a line per commit
+        write_synthetic(str(path), 5, height=SMALL_STORE_HW[0], width=SMALL_STORE_HW[1])
+    return path
+
+
+@pytest.fixture
+def small_store(tmp_path: Path, small_store_template: Path) -> Path:
+    """A fresh copy of `small_store_template`, free to damage."""
+    return Path(shutil.copytree(small_store_template, tmp_path / "demos"))

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import SMALL_STORE_HW
+from store_sizes import SMALL_STORE_HW
 
 from collect.lock import lock_path
 from collect.schema import StoreError, StoreLockedError

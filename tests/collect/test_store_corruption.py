@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import SMALL_STORE_HW
 from store_damage import DAMAGES, LOCK_CONTENTS, write_lock
+from store_sizes import SMALL_STORE_HW
 
 from collect.cli import main as collect_main
 from collect.cli import store_summary

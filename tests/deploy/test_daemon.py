@@ -479,11 +479,15 @@ def test_cmd_serve_builds_session_then_serves(monkeypatch: pytest.MonkeyPatch) -
     assert cmd_serve(args) == 0 and len(built) == 1 and served[0][0].port == 0
     cfg = built[0]
     assert isinstance(cfg, SessionConfig) and (cfg.model, cfg.sim_seed) == ("m.onnx", 4)
-    assert dict(cfg.hardware)["arm"] is None  # the dVRK options travel as plain pairs
+    assert cfg.hardware is None  # the sim backend needs no dVRK hardware config
+    args = parser.parse_args(["--model", "m.onnx", "--backend", "dvrk", "--arm", "PSM2"])
+    assert cmd_serve(args) == 0
+    hw = built[-1].hardware
+    assert (hw.arm, hw.camera) == ("PSM2", "opencv:0")  # a HardwareConfig, not a Namespace
     # a bad bind is a usage error: refused before the session (model, robot) is built
     args = parser.parse_args(["--model", "m.onnx", "--host", "0.0.0.0"])
     assert cmd_serve(args) == 2
-    assert len(built) == 1
+    assert len(built) == 2  # the refused bind built nothing
 
 
 # --- hardening: kit ids, session refusals, bind before load, token mode, CLI convention --------
@@ -566,7 +570,7 @@ def test_model_refused_is_one_line_exit_1(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 1, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
-    assert last.startswith("ivs-deploy serve: ") and "is a directory" in last
+    assert last.startswith("ivs-deploy: error: ") and "is a directory" in last
     assert "Traceback" not in proc.stderr
 
 

@@ -156,7 +156,10 @@ def setup(**robot_kw):
 
 def test_converges_and_terminates_from_commanded_pose() -> None:
     clock, robot, cam = setup()
-    res = run_correction(robot, cam, GoalPolicy(robot), identity_pre, (10, 10), "pick", clock=clock)
+    full = ServoConfig(pace=1.0)  # one whole step per tick
+    res = run_correction(
+        robot, cam, GoalPolicy(robot), identity_pre, (10, 10), "pick", clock=clock, cfg=full
+    )
     assert res.outcome == "terminated" and res.terminated
     # 2.5 mm away, 1 mm steps, stop within 0.6 mm: 2 or 3 updates at 10 Hz.
     assert res.updates in (2, 3)
@@ -175,6 +178,23 @@ def test_converges_and_terminates_from_commanded_pose() -> None:
     assert res.timing["cycles"] == res.updates + 1
     d = res.to_dict()
     assert d["status"] == "terminated" and "trace" not in d
+
+
+def test_default_pace_replaces_each_step_before_it_finishes() -> None:
+    # The default pace moves 0.4 of a step per tick (the dVRK's pace): more, shorter updates,
+    # and the distance is what the commanded pose really travelled, not the steps asked for.
+    clock, robot, cam = setup()
+    res = run_correction(robot, cam, GoalPolicy(robot), identity_pre, (10, 10), "pick", clock=clock)
+    assert res.outcome == "terminated"
+    assert all(m[2] == pytest.approx(4.0) for m in robot.moves)
+    assert res.updates >= 5  # 2.5 mm at 0.4 mm per tick, stopping within 0.6 mm
+    assert np.linalg.norm(robot.tip() - GOAL) <= 0.6 + 1e-9
+    travelled = sum(
+        float(np.linalg.norm(b.xy() - a.xy()))
+        for a, b in zip([START, *robot.bases[1:]], [*robot.bases[1:], res.end], strict=True)
+    )
+    assert res.distance_mm == pytest.approx(travelled)
+    assert res.distance_mm < res.updates * 1.0
 
 
 def test_cable_offset_is_corrected_by_vision_not_encoders() -> None:
@@ -199,7 +219,8 @@ def test_config_defaults_come_from_policy_metadata() -> None:
     pol = const_policy((1, 0), p=0.9)
     pol.rate_hz, pol.lambda_mm = 20.0, 0.5
     cfg = ServoConfig().resolve(pol)
-    assert (cfg.rate_hz, cfg.step_mm, cfg.speed_mm_s) == (20.0, 0.5, 10.0)
+    assert (cfg.rate_hz, cfg.step_mm, cfg.speed_mm_s) == (20.0, 0.5, 0.4 * 10.0)  # pace 0.4
+    assert ServoConfig(pace=1.0).resolve(pol).speed_mm_s == 10.0
     cfg = ServoConfig(rate_hz=5.0, step_mm=2.0, speed_mm_s=3.0).resolve(pol)
     assert (cfg.rate_hz, cfg.step_mm, cfg.speed_mm_s) == (5.0, 2.0, 3.0)
     with pytest.raises(ValueError, match="radius_mm"):
@@ -233,7 +254,7 @@ def test_radius_limit_never_left() -> None:
 
 def test_step_clip() -> None:
     clock, robot, cam = setup()
-    cfg = ServoConfig(normalize_step=False, max_step_mm=0.8, time_limit_s=0.3)
+    cfg = ServoConfig(normalize_step=False, max_step_mm=0.8, time_limit_s=0.3, pace=1.0)
     res = run_correction(
         robot, cam, const_policy((5.0, 0.0)), identity_pre, (0, 0), "pick", clock=clock, cfg=cfg
     )
@@ -242,7 +263,14 @@ def test_step_clip() -> None:
     # step_mm larger than max_step_mm is clipped as well
     clock, robot, cam = setup()
     res = correct(
-        robot, cam, const_policy((1.0, 0.0)), clock, "pick", step_mm=3.0, time_limit_s=0.1
+        robot,
+        cam,
+        const_policy((1.0, 0.0)),
+        clock,
+        "pick",
+        step_mm=3.0,
+        time_limit_s=0.1,
+        pace=1.0,
     )
     assert res.step_clips == 1 and res.distance_mm == pytest.approx(1.5)
 

@@ -327,4 +327,4 @@ def test_correction_end_to_end_with_onnx(tmp_path: Path) -> None:
     assert res.time_s == pytest.approx(0.3)
     assert res.timing["sections"]["infer"]["n"] == 4
     assert res.config["rate_hz"] == 10.0 and res.config["step_mm"] == 1.0
-    assert ServoConfig().resolve(ens).speed_mm_s == pytest.approx(10.0)
+    assert ServoConfig().resolve(ens).speed_mm_s == pytest.approx(4.0)  # pace 0.4 x 1 mm x 10 Hz

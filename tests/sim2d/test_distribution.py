@@ -104,3 +104,15 @@ def test_shipped_distribution_draws_instruments_the_world_runs(tmp_path) -> None
 def test_unknown_distribution_name_is_refused() -> None:
     with pytest.raises(DistributionError, match="no instrument distribution"):
         load_distribution("nope")
+
+
+def test_sample_profiles_cli_writes_loadable_draws(tmp_path, capsys) -> None:
+    from sim2d.cli import main
+
+    assert (
+        main(["sample-profiles", "lnd_1to2x", "--n", "2", "--seed", "9", "--out", str(tmp_path)])
+        == 0
+    )
+    written = capsys.readouterr().out.split()
+    assert len(written) == 2 and all(load_profile(p).name.startswith("lnd-9-") for p in written)
+    assert main(["sample-profiles", "lnd_1to2x", "--n", "0", "--out", str(tmp_path)]) == 1

@@ -163,7 +163,7 @@ def test_fit_cli_writes_a_complete_run(store: Path, tmp_path: Path, capsys) -> N
     metrics = json.loads((run / "metrics.json").read_text())
     assert len(metrics["history"]) == 2 and metrics["complete"]
     val = metrics["history"][-1]["val"]
-    assert len(val["members"]) == 2 and val["kappa"] == 2 and val["omega"] == 0.7
+    assert len(val["members"]) == 2 and val["kappa"] == 2 and val["omega"] == 0.9
     for key in ("angle_mean_deg", "precision", "recall"):
         assert key in val["ensemble"] and key in val["members"][0]
     split = json.loads((run / "split.json").read_text())

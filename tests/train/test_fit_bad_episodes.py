@@ -83,6 +83,6 @@ def test_cli_fit_on_a_truncated_chunk_exits_cleanly_naming_the_episode(
     cmd += ["--channels", "4,8", "--hidden", "16", "--epochs", "1", "--max-steps", "1"]
     cmd += ["--no-progress"]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert res.returncode == 2, (res.returncode, res.stderr[-2000:])  # train's error code
+    assert res.returncode == 1, (res.returncode, res.stderr[-2000:])  # a runtime error
     assert "episode 4: data/rgb frames" in res.stderr and "Blosc header" in res.stderr
     assert "Traceback" not in res.stderr

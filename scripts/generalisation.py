@@ -1,0 +1,125 @@
+"""IVS on instruments nobody tuned on: draws from an instrument distribution, UNCAL and IVS on each.
+
+    python scripts/generalisation.py --model data/ivs_A_k4.onnx [--distribution lnd_1to2x]
+        [--n 20] [--draw-seed 61000] [--trials 10] [--seed 62000] [--out out/generalisation]
+
+Draws ``n`` instruments (``sim2d.distribution``; draw i of a seed is fixed, so the table names
+each instrument by seed and index and anyone can draw it again), runs UNCAL and IVS on each for
+``trials`` trials (trial j on seed ``seed + j``), and writes ``generalisation.md`` (the table),
+``generalisation.json`` and ``generalisation.png`` (transfer success against the instrument's
+UNCAL tip error after approach). Draw and trial seeds here are reporting seeds: tune on others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tqdm import tqdm
+
+from deploy.eval import EvalConfig, evaluate
+from sim2d.distribution import load_distribution, write_draws
+
+
+def run(args: argparse.Namespace) -> list[dict]:
+    dist = load_distribution(args.distribution)
+    paths = write_draws(dist, args.draw_seed, args.n, args.out / "instruments")
+    rows = []
+    for path in tqdm(paths, desc="instruments", unit="inst", disable=args.no_progress):
+        row: dict = {"instrument": path.stem, "profile": str(path)}
+        for policy in ("uncal", "ivs"):
+            cfg = EvalConfig(
+                policy=policy,
+                instrument=str(path),
+                trials=args.trials,
+                seed=args.seed,
+                model=args.model if policy == "ivs" else None,
+            )
+            s, _ = evaluate(cfg, progress=False)
+            row[policy] = {
+                "transfer": s["transfer_success_rate"],
+                "transfers": f"{s['transfers_succeeded']}/{s['transfers_attempted']}",
+                "tip_error_mm": s["tip_error"]["all"]["mean_mm"],
+                "tip_error_p95_mm": s["tip_error"]["all"]["p95_mm"],
+            }
+            for kind in ("pick", "place"):
+                if kind in s:
+                    row[policy][kind] = {
+                        "updates": s[kind]["mean_updates"],
+                        "distance_mm": s[kind]["mean_correction_distance_mm"],
+                        "timeouts": s[kind]["correction_timeouts"],
+                    }
+        rows.append(row)
+    return rows
+
+
+def table(rows: list[dict], args: argparse.Namespace) -> str:
+    ok = sum(r["ivs"]["transfer"] >= 0.97 for r in rows)
+    lines = [
+        f"# IVS on {len(rows)} instruments drawn from `{args.distribution}` "
+        f"(draw seed {args.draw_seed}), {args.trials} trials each from seed {args.seed}",
+        "",
+        f"Model: `{args.model}`. IVS at or above 97 % on {ok} of {len(rows)} instruments.",
+        "",
+        "| instrument | UNCAL tip error mean / p95 mm | UNCAL transfer | IVS transfer "
+        "| IVS updates pick / place | IVS timeouts pick / place |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: r["uncal"]["tip_error_mm"]):
+        u, v = r["uncal"], r["ivs"]
+        upd = " / ".join(f"{v[k]['updates']:.1f}" if k in v else "-" for k in ("pick", "place"))
+        tmo = " / ".join(str(v[k]["timeouts"]) if k in v else "-" for k in ("pick", "place"))
+        lines.append(
+            f"| {r['instrument']} | {u['tip_error_mm']:.2f} / {u['tip_error_p95_mm']:.2f} | "
+            f"{100 * u['transfer']:.1f} % ({u['transfers']}) | "
+            f"{100 * v['transfer']:.1f} % ({v['transfers']}) | {upd} | {tmo} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    err = [r["uncal"]["tip_error_mm"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.scatter(err, [100 * r["ivs"]["transfer"] for r in rows], label="IVS (trained on A)")
+    ax.scatter(err, [100 * r["uncal"]["transfer"] for r in rows], marker="x", label="UNCAL")
+    ax.axhline(97, color="grey", lw=0.8, ls="--", label="97 %")
+    ax.set_xlabel("instrument's UNCAL tip error after approach, mean (mm)")
+    ax.set_ylabel("transfer success (%)")
+    ax.set_ylim(-3, 103)
+    ax.set_title("Drawn instruments: success against cable error")
+    ax.legend(loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    ap.add_argument("--model", required=True, help="exported IVS ensemble (ONNX)")
+    ap.add_argument("--distribution", default="lnd_1to2x", help="name or TOML path")
+    ap.add_argument("--n", type=int, default=20, help="instruments to draw")
+    ap.add_argument("--draw-seed", type=int, default=61000, help="seed of the draws")
+    ap.add_argument("--trials", type=int, default=10, help="trials per instrument and policy")
+    ap.add_argument("--seed", type=int, default=62000, help="first trial seed")
+    ap.add_argument("--out", type=Path, default=Path("out/generalisation"), help="output folder")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = run(args)
+    text = table(rows, args)
+    (args.out / "generalisation.md").write_text(text)
+    (args.out / "generalisation.json").write_text(json.dumps(rows, indent=2))
+    plot(rows, args.out / "generalisation.png")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
