@@ -30,7 +30,7 @@ Safety (all counted in the result, all on purpose testable):
   then holds, as after a fault). ``"report"``: the loop servoes as usual and only counts them;
   ``"ignore"``: not counted.
 
-Corrections are relative to ``robot.commanded_pose()`` (the setpoint, as on the dVRK: BRIEF §6),
+Corrections are relative to ``robot.commanded_pose()`` (the setpoint; on the dVRK ``setpoint_cp``),
 never to an encoder or camera estimate.
 """
 

@@ -112,10 +112,7 @@ def test_justfile_paths_form_one_pipeline() -> None:
 
 
 # Files owned elsewhere that still cite documents outside the repository; empty it as they go.
-CITATIONS_PENDING = {
-    "deploy/daemon.py", "deploy/onnx_policy.py", "deploy/servo.py", "sim2d/geometry.py",
-    "docs/DEPLOY.md",
-}  # fmt: skip
+CITATIONS_PENDING: set[str] = set()  # files allowed to cite outside documents: none
 CITATION = re.compile(r"BRIEF|\bissue[ -]\d|the lead\b|lead's|shared/")
 
 
