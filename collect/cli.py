@@ -112,9 +112,23 @@ def cmd_info(a: argparse.Namespace) -> int:
 
 
 def cmd_verify(a: argparse.Namespace) -> int:
+    bar = None
     if not a.quick and not a.no_progress:
-        print(f"verifying {a.store} (decoding every frame) ...", file=sys.stderr, flush=True)
-    report = check_store(a.store, deep=not a.quick)
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"verify {a.store}", unit="ep", file=sys.stderr)
+
+    def tick(i: int, n: int) -> None:
+        bar.total = n
+        bar.update(1)
+
+    try:
+        report = check_store(
+            a.store, deep=not a.quick, on_episode=tick if bar is not None else None
+        )
+    finally:
+        if bar is not None:
+            bar.close()
     for w in report.warnings:
         print(f"warning: {w}")
     for e in report.errors:

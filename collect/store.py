@@ -34,7 +34,7 @@ import struct
 import time
 import uuid
 from collections import Counter
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from itertools import product
 from pathlib import Path
@@ -475,10 +475,16 @@ def _missing_chunks(path: Path, name: str, arr: zarr.Array, rows: int) -> list[s
     ]
 
 
-def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckReport:
+def check_store(
+    path: str | os.PathLike[str],
+    *,
+    deep: bool = True,
+    on_episode: Callable[[int, int], None] | None = None,
+) -> CheckReport:
     """Check every invariant of a store; with ``deep`` also decode all data and check digests.
 
     Without ``deep`` it still reads every chunk's Blosc header (not its data) and the meta rows.
+    ``on_episode(i, n)`` is called after each decoded episode of the deep check (progress).
 
     Never raises on a damaged store: the problems are in the report.
     """
@@ -529,6 +535,9 @@ def check_store(path: str | os.PathLike[str], *, deep: bool = True) -> CheckRepo
         except StoreError as e:
             report.errors.append(str(e))
             continue
+        finally:
+            if on_episode is not None:
+                on_episode(i, len(reader))
         report.errors += _episode_problems(i, ep)
     return report
 
