@@ -86,6 +86,24 @@ SHADOW_GAIN = 0.55
 SHAFT_DIR = np.array([0.45, 1.0]) / math.hypot(0.45, 1.0)  # towards the arm's base
 SHAFT_WIDTH_MM = 6.0
 JAW_W_MM, JAW_L_MM = 1.3, 4.2
+# The registration fiducial: a blue ball on a clip on the shaft, drawn only when a renderer is
+# given one (``Renderer.fiducial``); frames without it are unchanged.
+FIDUCIAL = (40, 90, 225)
+FIDUCIAL_EDGE = (20, 45, 140)
+FIDUCIAL_ALONG_MM = 14.0  # ball centre from the jaw tip, along the shaft (top view)
+FIDUCIAL_RADIUS_MM = 3.0  # ball radius (a 6 mm ball)
+
+
+@dataclass(frozen=True)
+class Fiducial:
+    """A ball on the shaft, ``along_mm`` from the tip towards the arm's base (top view)."""
+
+    along_mm: float = FIDUCIAL_ALONG_MM
+    radius_mm: float = FIDUCIAL_RADIUS_MM
+
+    def offset_mm(self) -> np.ndarray:
+        """The ball centre minus the tip, board mm (the shaft's direction is fixed)."""
+        return SHAFT_DIR * self.along_mm
 
 
 def mapping_scale(affine: np.ndarray) -> float:
@@ -131,6 +149,7 @@ class Renderer:
         None = the nominal ``cam.affine``. The look's jitter moves the picture against it."""
         self.cam = cam
         self.look = look
+        self.fiducial: Fiducial | None = None  # set to draw a registration ball on the shaft
         a = cam.affine.copy() if affine is None else np.array(affine, dtype=float)
         a[:, 2] += np.asarray(look.jitter_px)
         self.affine = a
@@ -239,6 +258,10 @@ class Renderer:
         self._poly(img, shaft, self.c(SHAFT_EDGE))
         self._poly(img, inner, self.c(SHAFT))
         self._circle(img, wrist, SHAFT_WIDTH_MM / 2 * 0.7, self.c(SHAFT))
+        if self.fiducial is not None:
+            c = tip + self.fiducial.offset_mm()
+            self._circle(img, c, self.fiducial.radius_mm, self.c(FIDUCIAL_EDGE))
+            self._circle(img, c, self.fiducial.radius_mm * 0.85, self.c(FIDUCIAL))
 
     def render(
         self,
