@@ -5,6 +5,8 @@
   ivs-deploy replay --policy ivs --model MODEL.onnx --seed 60003 --out trial.mp4
   ivs-deploy plot out/uncal_A.json out/ivs_A.json --out success.png
   ivs-deploy serve --backend sim|dvrk --model MODEL.onnx
+  ivs-deploy register --backend sim --sim-camera mount_left --out registration.toml
+  ivs-deploy perceive --backend sim --camera mount_left --out overlay.png
 
 Options follow the convention of all four tools (docs/CLI.md).
 """
@@ -18,6 +20,7 @@ from pathlib import Path
 
 from . import cli_common as cc
 from .daemon import add_serve_args
+from .dvrk import add_hardware_args
 from .eval import EvalConfig, evaluate
 from .stats import format_rate
 
@@ -188,6 +191,82 @@ def cmd_plot(a: argparse.Namespace) -> int:
     return 0
 
 
+def _registration_summary(reg) -> dict:
+    out = {
+        "date": reg.date,
+        "backend": reg.backend,
+        "points": reg.points,
+        "samples": reg.samples,
+        "rms_px": reg.rms_px,
+        "rms_mm": reg.rms_mm,
+        "robot_to_px": reg.robot_to_px.tolist(),
+        "notes": reg.notes,
+    }
+    if reg.board_to_px is not None:
+        out["board_to_px"] = reg.board_to_px.tolist()
+        out["board_residual_mm"] = reg.board_residual_mm
+        out["board_to_robot"] = reg.board_to_robot.tolist()
+    return out
+
+
+def cmd_register(a: argparse.Namespace) -> int:
+    from .dvrk import hardware_config_from_args
+    from .registration import RegistrationConfig, register
+
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
+    try:
+        cfg = RegistrationConfig(
+            backend=a.backend,
+            out=a.out,
+            nx=a.nx,
+            ny=a.ny,
+            approaches=a.approaches,
+            speed_mm_s=a.speed,
+            max_rms_mm=a.max_rms_mm,
+            instrument=a.instrument,
+            camera=a.sim_camera,
+            seed=a.sim_seed,
+            hardware=hardware_config_from_args(a) if a.backend == "dvrk" else None,
+        )
+    except ValueError as e:
+        raise cc.UsageError(str(e)) from None
+    s = _registration_summary(register(cfg))
+    rows = [
+        ("points / samples", f"{s['points']} / {s['samples']}"),
+        ("robot->pixel rms", f"{s['rms_px']:.2f} px ({s['rms_mm']:.3f} mm)"),
+    ]
+    if "board_residual_mm" in s:
+        rows.append(("board layout rms", f"{s['board_residual_mm']:.3f} mm"))
+    rows += [("written", str(a.out)), ("notes", s["notes"] or "-")]
+    cc.emit(s, a.json, cc.table(rows))
+    return 0
+
+
+def cmd_perceive(a: argparse.Namespace) -> int:
+    from .overlay import PerceiveConfig, perceive_overlay
+
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
+    r = perceive_overlay(
+        PerceiveConfig(
+            out=a.out,
+            camera=a.camera,
+            instrument=a.instrument,
+            seed=a.seed,
+            registration=a.registration,
+        )
+    )
+    rows = [
+        ("pegs seen", f"{len(r['pegs_seen'])}/12"),
+        ("layout rms", f"{r['residual_mm']:.3f} mm"),
+        ("blocks", ", ".join(f"peg {b['peg_id']} {b['yaw_deg']:.1f} deg" for b in r["blocks"])),
+        ("overlay", str(a.out)),
+    ]
+    cc.emit(r, a.json, cc.table(rows))
+    return 0
+
+
 def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", choices=["uncal", "ivs", "cal"], default="uncal", help="policy")
     p.add_argument("--instrument", default="A", help="profile name (A, B, C, ideal) or TOML path")
@@ -251,6 +330,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     add_serve_args(sub)
+
+    g = sub.add_parser("register", help="fit the camera<->robot map from a ball on the shaft")
+    g.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")
+    g.add_argument("--out", type=Path, default=Path("registration.toml"), help="TOML to write")
+    g.add_argument("--nx", type=int, default=5, help="grid columns")
+    g.add_argument("--ny", type=int, default=4, help="grid rows")
+    g.add_argument("--approaches", type=int, choices=[2, 4], default=4, help="arrivals per point")
+    g.add_argument("--speed", type=float, default=10.0, help="move speed, mm/s (at most 30)")
+    g.add_argument("--max-rms-mm", type=float, default=0.8, help="refuse a worse fit")
+    g.add_argument("--instrument", default="A", help="sim: instrument profile name or TOML")
+    g.add_argument("--sim-camera", default=None, help="sim: camera profile name or TOML")
+    g.add_argument("--sim-seed", type=int, default=0, help="sim: episode seed")
+    add_hardware_args(g)
+    cc.add_json(g, "the fitted maps and residuals")
+    g.set_defaults(func=cmd_register)
+
+    v = sub.add_parser("perceive", help="localise pegs and blocks in one frame, draw an overlay")
+    v.add_argument("--backend", choices=["sim"], default="sim", help="frame source")
+    v.add_argument("--camera", default=None, help="sim camera profile name or TOML")
+    v.add_argument("--instrument", default="A", help="sim instrument profile")
+    v.add_argument("--seed", type=int, default=0, help="sim scene seed")
+    v.add_argument(
+        "--registration", type=Path, default=None, help="registration TOML: its board_to_px prior"
+    )
+    v.add_argument("--out", type=Path, default=Path("overlay.png"), help="PNG to write")
+    cc.add_json(v, "what was found")
+    v.set_defaults(func=cmd_perceive)
     return ap
 
 

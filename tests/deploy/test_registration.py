@@ -221,3 +221,32 @@ def test_register_over_fake_dvrk_stops_and_holds_when_clipped() -> None:
     with pytest.raises(RegistrationError, match="clipped"):
         register(cfg, rig=rig)
     assert fake.psm.commands("servo_cp")  # hold re-sent the setpoint
+
+
+# --- the CLI ------------------------------------------------------------------------------------
+def test_cli_register_and_perceive(tmp_path) -> None:
+    import json
+
+    from deploy.cli import main
+
+    reg = tmp_path / "r.toml"
+    args = ["register", "--instrument", "ideal", "--sim-camera", "mount_right", "--nx", "4"]
+    args += [
+        "--ny",
+        "3",
+        "--approaches",
+        "2",
+        "--out",
+        str(reg),
+        "--json",
+        str(tmp_path / "r.json"),
+    ]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["points"] == 12
+    assert main(["register", "--nx", "2", "--ny", "2", "--out", str(reg)]) == 2  # < 12 points
+    out = tmp_path / "o.png"
+    args = ["perceive", "--camera", "mount_right", "--registration", str(reg), "--out", str(out)]
+    assert main([*args, "--json", str(tmp_path / "p.json")]) == 0
+    found = json.loads((tmp_path / "p.json").read_text())
+    assert len(found["pegs_seen"]) == 12 and len(found["blocks"]) == 6
+    assert cv2.imread(str(out)).shape == (544, 832, 3)
