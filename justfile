@@ -73,6 +73,14 @@ bench-sim *args:
 bench-perception *args:
     {{py}} scripts/bench_perception.py {{args}}
 
+# Camera<->robot registration on the simulator against the truth (seeds 60000+).
+bench-registration *args:
+    {{py}} scripts/bench_registration.py {{args}}
+
+# Register the camera to the robot (ball on the shaft over a grid); writes out/registration.toml.
+register *args:
+    {{bin}}/ivs-deploy register --out out/registration.toml {{args}}
+
 # Preprocessing + inference latency for k = 1, 2, 4, 8.
 bench-infer *args:
     {{py}} scripts/bench_infer.py {{args}}

@@ -33,8 +33,8 @@ def board_grid() -> np.ndarray:
     return np.column_stack([xs.ravel(), ys.ravel()])
 
 
-def measure(instrument: str, camera: str, seed: int) -> dict:
-    cfg = RegistrationConfig(instrument=instrument, camera=camera, seed=seed)
+def measure(instrument: str, camera: str, seed: int, nx: int = 5, ny: int = 4) -> dict:
+    cfg = RegistrationConfig(instrument=instrument, camera=camera, seed=seed, nx=nx, ny=ny)
     reg = register(cfg)
     world = sim2d.PegWorld(instrument, seed=seed, camera=camera, render=False)
     true_cam = world.judge.camera_affine()
@@ -74,10 +74,12 @@ def main() -> None:
     ap.add_argument(
         "--cameras", default="mount_left,mount_right,noisy_depth", help="(default: the 3 mounts)"
     )
+    ap.add_argument("--nx", type=int, default=5, help="grid columns (default: 5)")
+    ap.add_argument("--ny", type=int, default=4, help="grid rows (default: 4)")
     ap.add_argument("--json", default=None, help="write the rows here (default: none)")
     a = ap.parse_args()
     rows = [
-        measure(i, c, s)
+        measure(i, c, s, a.nx, a.ny)
         for i in a.instruments.split(",")
         for c in a.cameras.split(",")
         for s in range(a.seed, a.seed + a.seeds)
