@@ -34,16 +34,19 @@ import logging
 import math
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from deploy.dvrk import HardwareConfig
 from deploy.interfaces import Pose
+from deploy.perception import PerceptionConfig, PerceptionError, locate_board
 from deploy.registration_fit import (
     DegenerateFit,
+    backproject,
     compose_affine,
     fit_affine_2d,
     fit_rigid_3d,
@@ -128,7 +131,7 @@ class RegistrationConfig:
     camera: str | None = None  # sim camera profile (None = default)
     seed: int = 0  # sim episode seed
     # dvrk backend
-    hardware: Any = None  # deploy.dvrk.HardwareConfig; None = its defaults
+    hardware: HardwareConfig | None = None  # arm, frame map and camera; None = the defaults
 
     def __post_init__(self) -> None:
         if self.backend not in ("sim", "dvrk"):
@@ -312,8 +315,6 @@ def collect(
 
 def _ball_xyz(uv: tuple[float, float], depth: np.ndarray, intr: Any) -> np.ndarray:
     """The ball's visible surface point: the median depth in a 5x5 window at its centre."""
-    from deploy.registration_fit import backproject
-
     u, v = int(round(uv[0])), int(round(uv[1]))
     win = np.asarray(depth[max(0, v - 2) : v + 3, max(0, u - 2) : u + 3], dtype=float)
     z = float(np.nanmedian(win)) if np.isfinite(win).any() else math.nan
@@ -372,10 +373,6 @@ def fit_samples(data: dict, cfg: RegistrationConfig, backend: str = "") -> Regis
 
 def add_board_frame(reg: Registration, height: np.ndarray, prior: np.ndarray) -> Registration:
     """Add the board frame from the peg layout of one height image (``locate_board``)."""
-    from dataclasses import replace
-
-    from deploy.perception import PerceptionConfig, PerceptionError, locate_board
-
     try:
         fit = locate_board(np.asarray(height, dtype=np.float32), prior, PerceptionConfig())
     except PerceptionError as e:
@@ -413,7 +410,7 @@ def dvrk_rig(cfg: RegistrationConfig) -> Rig:
     """The dVRK through ``DvrkRobot`` and the configured camera (connected here)."""
     import time
 
-    from deploy.dvrk import HardwareConfig, build_hardware
+    from deploy.dvrk import build_hardware
 
     robot, camera = build_hardware(cfg.hardware or HardwareConfig())
     robot.connect()
@@ -463,8 +460,6 @@ def register(
         notes.append("no height image: board frame not fitted")
     if reg.camera_to_robot is None:
         notes.append("no depth + intrinsics: 3-D camera_to_robot not fitted")
-    from dataclasses import replace
-
     reg = replace(reg, notes="; ".join(notes))
     if cfg.out is not None:
         write_registration(reg, cfg.out)

@@ -250,3 +250,43 @@ def test_cli_register_and_perceive(tmp_path) -> None:
     found = json.loads((tmp_path / "p.json").read_text())
     assert len(found["pegs_seen"]) == 12 and len(found["blocks"]) == 6
     assert cv2.imread(str(out)).shape == (544, 832, 3)
+
+
+def test_fit_samples_adds_the_3d_camera_pose_when_depth_is_given() -> None:
+    cfg = RegistrationConfig(nx=4, ny=3, approaches=2, marker_offset_mm=(0.0, 0.0))
+    r = np.random.default_rng(4)
+    enc = np.repeat(r.uniform([0, 0], [90, 45], (12, 1, 2)), 2, axis=1)
+    robot3 = np.concatenate([enc, np.zeros((12, 2, 1))], axis=2)
+    rr, t = rot([0.1, 1.0, 0.2], 3.0), np.array([10.0, -5.0, 420.0])
+    cam = (robot3 - t) @ rr  # camera points such that robot = R cam + t
+    data = {"encoder": enc, "pixel": apply_affine(A_TRUE, enc), "xyz": cam}
+    reg = fit_samples(data, cfg)
+    assert np.allclose(reg.camera_to_robot[0], rr) and np.allclose(reg.camera_to_robot[1], t)
+    assert reg.rms_3d_mm < 1e-9
+
+
+def test_a_move_that_never_finishes_stops_the_run_and_holds() -> None:
+    from deploy.interfaces import Pose
+
+    class Stuck:
+        held = 0
+
+        def move_to(self, pose, speed=None):
+            return pose
+
+        def is_busy(self):
+            return True
+
+        def commanded_pose(self):
+            return Pose(50.0, 30.0)
+
+        def hold(self):
+            self.held += 1
+
+    clock = FakeClock()
+    robot = Stuck()
+    rig = Rig(robot, lambda: (None, None, None, None), clock.advance, clock.now)
+    cfg = RegistrationConfig(nx=4, ny=3, approaches=2, move_timeout_s=1.0)
+    with pytest.raises(RegistrationError, match="move_timeout_s"):
+        register(cfg, rig=rig)
+    assert robot.held == 1
