@@ -105,6 +105,8 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":
         raise cc.UsageError("--camera needs --perception vision")
+    if getattr(a, "registration", None) and a.perception != "vision":
+        raise cc.UsageError("--registration needs --perception vision")
     if getattr(a, "uncertain_ticks", 3) < 1:
         raise cc.UsageError(f"--uncertain-ticks must be >= 1, got {a.uncertain_ticks}")
     if a.policy == "cal" and not a.calibration:
@@ -124,6 +126,7 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         calibration=a.calibration,
         perception=a.perception,
         camera=a.camera,
+        registration=str(a.registration) if getattr(a, "registration", None) else None,
         on_uncertain=getattr(a, "on_uncertain", "report"),
         uncertain_ticks=getattr(a, "uncertain_ticks", 3),
         extra=extra,
@@ -283,6 +286,11 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--camera", default=None, help="camera profile (name or TOML) for --perception vision"
+    )
+    p.add_argument(
+        "--registration",
+        default=None,
+        help="registration TOML (ivs-deploy register): its board_to_px is the vision prior",
     )
     p.add_argument(
         "--on-uncertain",

@@ -37,6 +37,7 @@ class EvalConfig:
     calibration: str | None = None  # ONNX calibration model (cal)
     perception: str = "truth"  # "truth" (judge + noise) | "vision" (deploy.perception, RGB-D)
     camera: str | None = None  # camera profile name or TOML path (None = the nominal mount)
+    registration: str | None = None  # vision: registration TOML whose board_to_px is the prior
     probe_tip_error: bool = True  # record true tip error at the end of each approach (sim only)
     # The model's safety signal (ivs; deploy/servo.py): "hold" holds and ends the correction
     # as "uncertain", "report" only records it, "ignore" neither.
@@ -71,6 +72,17 @@ def _compensator(cfg: EvalConfig, session: SimSession):
     return None
 
 
+def _registered_prior(cfg: EvalConfig) -> np.ndarray | None:
+    if cfg.registration is None:
+        return None
+    from .registration import load_registration
+
+    reg = load_registration(cfg.registration)
+    if reg.board_to_px is None:
+        raise ValueError(f"{cfg.registration}: no board_to_px (register with a height image)")
+    return reg.board_to_px
+
+
 def run_one_trial(
     cfg: EvalConfig,
     seed: int,
@@ -86,6 +98,7 @@ def run_one_trial(
         render=cfg.policy == "ivs" or bool(wrap_clock),
         perception=cfg.perception,
         camera=cfg.camera,
+        prior=_registered_prior(cfg),
     )
     if wrap_clock is not None:
         session.clock = wrap_clock(session)
@@ -258,7 +271,13 @@ def _perception(cfg: EvalConfig) -> dict:
         from sim2d import load_camera_profile
 
         cam = load_camera_profile(cfg.camera)  # refuses a bad profile before any trial runs
-        return {"mode": "vision", "camera": cam.name, "camera_profile": cam.to_toml()}
+        _registered_prior(cfg)  # refuses a bad registration before any trial runs
+        return {
+            "mode": "vision",
+            "camera": cam.name,
+            "camera_profile": cam.to_toml(),
+            "registration": cfg.registration,
+        }
     c = SimConfig()
     return {
         "mode": "sim-rgbd",

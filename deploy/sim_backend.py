@@ -53,10 +53,11 @@ class SimSession:
         render: bool = True,
         perception: str = "truth",
         camera: str | None = None,
+        prior: Any = None,
     ) -> SimSession:
         """``perception``: "truth" (the judge's poses plus noise, the validated default) or
         "vision" (``deploy.perception`` on RGB-D frames through the camera profile ``camera``,
-        knowing only the nominal mapping)."""
+        knowing only the nominal mapping, or the board->pixel ``prior`` of a registration)."""
         if perception not in ("truth", "vision"):
             raise ValueError(f"perception must be 'truth' or 'vision', got {perception!r}")
         s = _sim2d()
@@ -67,7 +68,12 @@ class SimSession:
             from .perception import VisionPerceiver
 
             period = 1.0 / w.config.camera_fps
-            session.vision = VisionPerceiver(w.camera, w.camera.affine, w.clock, period_s=period)
+            session.vision = VisionPerceiver(
+                w.camera,
+                w.camera.affine if prior is None else prior,
+                w.clock,
+                period_s=period,
+            )
         return session
 
     def perceive(self):

@@ -250,6 +250,15 @@ def test_cli_register_and_perceive(tmp_path) -> None:
     found = json.loads((tmp_path / "p.json").read_text())
     assert len(found["pegs_seen"]) == 12 and len(found["blocks"]) == 6
     assert cv2.imread(str(out)).shape == (544, 832, 3)
+    # eval takes the registration's board_to_px as the vision prior, and only with vision
+    from deploy.eval import EvalConfig, _registered_prior
+    from deploy.sim_backend import SimSession
+
+    prior = _registered_prior(EvalConfig(perception="vision", registration=str(reg)))
+    assert np.allclose(prior, load_registration(reg).board_to_px)
+    session = SimSession.make("A", 0, perception="vision", camera="mount_right", prior=prior)
+    assert np.allclose(session.vision.prior, prior) and len(session.perceive().blocks) == 6
+    assert main(["eval", "--registration", str(reg), "--trials", "1"]) == 2
 
 
 def test_fit_samples_adds_the_3d_camera_pose_when_depth_is_given() -> None:
