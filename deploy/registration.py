@@ -30,6 +30,7 @@ checking every field). See docs/DEPLOY.md, "Registration".
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import logging
 import math
 import tomllib
@@ -56,7 +57,8 @@ from deploy.registration_fit import (
 log = logging.getLogger(__name__)
 
 VERSION = 1
-# The sim's ball: 14 mm from the tip along the shaft's top-view direction (sim2d.render).
+# The sim's ball: 14 mm from the tip along the shaft's top-view direction (sim2d.render.Fiducial;
+# deploy does not import sim2d at module level, a test keeps the two equal).
 SIM_MARKER_OFFSET_MM = (14.0 * 0.45 / math.hypot(0.45, 1.0), 14.0 / math.hypot(0.45, 1.0))
 
 
@@ -476,8 +478,8 @@ def registration_toml(reg: Registration) -> str:
         "# Camera<->robot registration written by `ivs-deploy register` (docs/DEPLOY.md).",
         "[registration]",
         f"version = {VERSION}",
-        f'date = "{reg.date}"',
-        f'backend = "{reg.backend}"',
+        f"date = {json.dumps(reg.date)}",
+        f"backend = {json.dumps(reg.backend)}",
         f"points = {reg.points}",
         f"samples = {reg.samples}",
         f"rms_px = {reg.rms_px!r}",
@@ -497,7 +499,7 @@ def registration_toml(reg: Registration) -> str:
             f"camera_to_robot_translation_mm = [{', '.join(repr(float(v)) for v in t)}]",
             f"rms_3d_mm = {reg.rms_3d_mm!r}",
         ]
-    lines.append(f'notes = "{reg.notes}"')
+    lines.append(f"notes = {json.dumps(reg.notes)}")
     return "\n".join(lines) + "\n"
 
 

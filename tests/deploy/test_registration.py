@@ -139,6 +139,13 @@ def test_config_and_fit_refusals() -> None:
 
 
 # --- the sim ------------------------------------------------------------------------------------
+def test_sim_marker_offset_agrees_with_the_renderer() -> None:
+    from deploy.registration import SIM_MARKER_OFFSET_MM
+    from sim2d.render import Fiducial
+
+    assert np.allclose(SIM_MARKER_OFFSET_MM, Fiducial().offset_mm(), atol=1e-12)
+
+
 def test_register_on_sim_matches_the_true_camera_and_round_trips(tmp_path) -> None:
     import sim2d
 
