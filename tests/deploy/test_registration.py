@@ -177,7 +177,7 @@ def test_register_on_sim_matches_the_true_camera_and_round_trips(tmp_path) -> No
 DCFG = DvrkConfig(origin_m=(-0.05, 0.02), z_travel_m=-0.10, z_grasp_m=-0.115)
 
 
-def dvrk_rig(offset=(0.0, 0.0)) -> tuple[Rig, DvrkRobot, FakeDvrk]:
+def dvrk_rig(offset=(0.0, 0.0), pinhole=None) -> tuple[Rig, DvrkRobot, FakeDvrk]:
     import deploy.fake_dvrk as kdl
 
     clock = FakeClock(10.0)
@@ -191,6 +191,12 @@ def dvrk_rig(offset=(0.0, 0.0)) -> tuple[Rig, DvrkRobot, FakeDvrk]:
 
     def read():  # a camera that sees the ball where the measured pose puts it
         p = robot.encoder_pose()
+        if pinhole is not None:  # an RGB-D camera: (R, t) robot = R cam + t, intrinsics k
+            r, t, k = pinhole
+            cam = (np.array([p.x, p.y, 0.0]) - t) @ r
+            uv = project(cam[None], k)[0]
+            depth = np.full((544, 832), cam[2], np.float32)
+            return ball_image(tuple(uv), shape=(544, 832)), None, depth, k
         return (
             ball_image(apply_affine(A_TRUE, np.array([p.x, p.y]) + offset), shape=(544, 832)),
             None,
@@ -306,3 +312,15 @@ def test_a_move_that_never_finishes_stops_the_run_and_holds() -> None:
     with pytest.raises(RegistrationError, match="move_timeout_s"):
         register(cfg, rig=rig)
     assert robot.held == 1
+
+
+def test_register_over_fake_dvrk_with_an_rgbd_camera_fits_the_3d_pose() -> None:
+    r = rot([0.05, 0.1, 1.0], 0.4) @ np.diag([1.0, -1.0, -1.0])  # looking down, turned
+    t = np.array([40.0, 30.0, 400.0])
+    k = (900.0, 900.0, 416.0, 272.0)
+    rig, _, _ = dvrk_rig(pinhole=(r, t, k))
+    cfg = RegistrationConfig(backend="dvrk", nx=4, ny=3, approaches=2, marker_offset_mm=(0, 0))
+    reg = register(cfg, rig=rig)
+    rr, tt = reg.camera_to_robot
+    assert np.allclose(rr, r, atol=2e-3) and np.allclose(tt, t, atol=1.0)
+    assert reg.rms_3d_mm < 0.1 and "3-D" not in reg.notes
