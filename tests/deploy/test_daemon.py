@@ -554,11 +554,15 @@ def test_taken_port_fails_fast_with_one_line(assets_dir: Path) -> None:
             capture_output=True, text=True, env=env, timeout=30,
         )  # fmt: skip
         elapsed = time.monotonic() - t
+        # what starting the interpreter and importing the CLI costs on this machine right now
+        t = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import deploy.cli"], env=env, check=True)
+        startup = time.monotonic() - t
     assert proc.returncode == 1, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert f"cannot listen on 127.0.0.1:{port}" in lines[0] and "in use" in lines[0]
-    assert elapsed < 1.5  # interpreter start + imports; the model is never loaded
+    assert elapsed < startup + 1.0, (elapsed, startup)  # the model is never loaded
     assert "loaded" not in proc.stderr
 
 
