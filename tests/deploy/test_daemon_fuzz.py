@@ -98,7 +98,9 @@ def test_burst_of_200_connections_keeps_health_fast(daemon: Daemon) -> None:
     result = burst_health(daemon.address[1], connections=200, rounds=3)
     assert set(result["health_status"]) == {"200"}, result
     assert result["health_max_ms"] < 1000.0, result
-    assert set(result["burst_status"]) <= {"200", "503"}, result
+    # the burst itself is answered 200, 503 (over the connection cap) or, on a loaded machine,
+    # 408 (its request deadline passed): never a 5xx from a crash, never a hang
+    assert set(result["burst_status"]) <= {"200", "408", "503"}, result
 
 
 def test_connection_cap_answers_503_quickly_and_reserves_health() -> None:

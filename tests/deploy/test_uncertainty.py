@@ -63,8 +63,21 @@ def test_scores() -> None:
     assert not crop_features(np.zeros((4, 4, 3), np.uint8), (0, 0, 0)).any()
 
 
-def test_metadata_without_block_has_no_signal(assets_dir: Path) -> None:
-    pol = OnnxEnsemble(assets_dir / ASSET, warmup=0)
+def _without_block(assets_dir: Path, tmp_path: Path) -> Path:
+    """A copy of the committed model as older exports wrote it: no ``uncertainty`` block."""
+    md = _asset_meta(assets_dir)
+    md.pop("uncertainty", None)
+    proto = onnx.load(str(assets_dir / ASSET))
+    for p in proto.metadata_props:
+        if p.key == "ivs":
+            p.value = json.dumps(md)
+    path = tmp_path / "no_unc.onnx"
+    onnx.save(proto, str(path))
+    return path
+
+
+def test_metadata_without_block_has_no_signal(assets_dir: Path, tmp_path: Path) -> None:
+    pol = OnnxEnsemble(_without_block(assets_dir, tmp_path), warmup=0)
     assert pol.metadata.uncertainty is None and not pol.has_uncertainty
     out = pol.query(np.zeros((*pol.input_size, 3), np.uint8), "pick")
     assert out.valid and out.uncertain is None and out.disagreement is None and out.ood is None
