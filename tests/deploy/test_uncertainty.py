@@ -63,17 +63,21 @@ def test_scores() -> None:
     assert not crop_features(np.zeros((4, 4, 3), np.uint8), (0, 0, 0)).any()
 
 
-def _without_block(assets_dir: Path, tmp_path: Path) -> Path:
-    """A copy of the committed model as older exports wrote it: no ``uncertainty`` block."""
-    md = _asset_meta(assets_dir)
-    md.pop("uncertainty", None)
+def _asset_with_meta(assets_dir: Path, md: dict, path: Path) -> Path:
+    """A copy of the committed model at ``path`` whose IVS metadata is ``md``."""
     proto = onnx.load(str(assets_dir / ASSET))
     for p in proto.metadata_props:
         if p.key == "ivs":
             p.value = json.dumps(md)
-    path = tmp_path / "no_unc.onnx"
     onnx.save(proto, str(path))
     return path
+
+
+def _without_block(assets_dir: Path, tmp_path: Path) -> Path:
+    """A copy of the committed model as older exports wrote it: no ``uncertainty`` block."""
+    md = _asset_meta(assets_dir)
+    md.pop("uncertainty", None)
+    return _asset_with_meta(assets_dir, md, tmp_path / "no_unc.onnx")
 
 
 def test_metadata_without_block_has_no_signal(assets_dir: Path, tmp_path: Path) -> None:
@@ -87,12 +91,7 @@ def test_metadata_without_block_has_no_signal(assets_dir: Path, tmp_path: Path) 
 def test_block_round_trips_through_a_model_file(assets_dir: Path, tmp_path: Path) -> None:
     md = _asset_meta(assets_dir)
     md["uncertainty"] = _block()
-    proto = onnx.load(str(assets_dir / ASSET))
-    for p in proto.metadata_props:
-        if p.key == "ivs":
-            p.value = json.dumps(md)
-    path = tmp_path / "with_unc.onnx"
-    onnx.save(proto, str(path))
+    path = _asset_with_meta(assets_dir, md, tmp_path / "with_unc.onnx")
     pol = OnnxEnsemble(path, warmup=0)
     u = pol.metadata.uncertainty
     assert u is not None and u.quantile == 0.99 and u.subtasks["place"].ood == 4.0
