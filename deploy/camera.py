@@ -328,7 +328,9 @@ class RosImageCamera(_CameraBase):
         errors = []
         for flavour in ("ros2", "ros1") if self.ros is None else (self.ros,):
             try:
-                (self._connect_ros2 if flavour == "ros2" else self._connect_ros1)()
+                self._shutdown = ros_subscribe(
+                    flavour, self.node_name, [(self.topic, "Image", self.on_image, 1)], "camera"
+                )
                 log.info("subscribed to %s over %s", self.topic, flavour)
                 return
             except ImportError as e:
@@ -354,33 +356,6 @@ class RosImageCamera(_CameraBase):
             self._newest.put(image_msg_to_rgb(msg))
         except CameraError as e:
             log.error("dropping image from %s: %s", self.topic, e)
-
-    def _connect_ros2(self) -> None:
-        rclpy = importlib.import_module("rclpy")
-        image_t = importlib.import_module("sensor_msgs.msg").Image
-        executors = importlib.import_module("rclpy.executors")
-        if not rclpy.ok():
-            rclpy.init()
-        node = rclpy.create_node(self.node_name)
-        node.create_subscription(image_t, self.topic, self.on_image, 1)
-        executor = executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        thread = threading.Thread(target=executor.spin, name="ros2-camera", daemon=True)
-        thread.start()
-
-        def shutdown() -> None:
-            executor.shutdown()
-            node.destroy_node()
-
-        self._shutdown = shutdown
-
-    def _connect_ros1(self) -> None:
-        rospy = importlib.import_module("rospy")
-        image_t = importlib.import_module("sensor_msgs.msg").Image
-        if not rospy.core.is_initialized():
-            rospy.init_node(self.node_name, anonymous=True, disable_signals=True)
-        sub = rospy.Subscriber(self.topic, image_t, self.on_image, queue_size=1, buff_size=2**24)
-        self._shutdown = sub.unregister
 
 
 class PlaybackCamera(_CameraBase):
@@ -509,3 +484,42 @@ def open_camera(
     if s.kind == "ros":
         return RosImageCamera(s.source, cfg, clock)
     return PlaybackCamera(_fake_frames(s.source), cfg, clock)
+
+
+#: (topic, sensor_msgs message type name, callback, queue length)
+RosSubscription = tuple[str, str, Callable[[Any], None], int]
+
+
+def ros_subscribe(
+    flavour: str, node_name: str, subs: list[RosSubscription], name: str
+) -> Callable[[], None]:
+    """Subscribe to ``subs`` over ROS 2 (``flavour`` "ros2", spun on a daemon thread called
+    ``ros2-<name>``) or ROS 1 ("ros1"); return the function that undoes it. Raises ImportError
+    when that ROS is not installed. The one ROS subscription code of the camera readers."""
+    if flavour == "ros2":
+        rclpy = importlib.import_module("rclpy")
+        msgs = importlib.import_module("sensor_msgs.msg")
+        executors = importlib.import_module("rclpy.executors")
+        if not rclpy.ok():
+            rclpy.init()
+        node = rclpy.create_node(node_name)
+        for topic, kind, cb, queue in subs:
+            node.create_subscription(getattr(msgs, kind), topic, cb, queue)
+        executor = executors.SingleThreadedExecutor()
+        executor.add_node(node)
+        threading.Thread(target=executor.spin, name=f"ros2-{name}", daemon=True).start()
+
+        def shutdown() -> None:
+            executor.shutdown()
+            node.destroy_node()
+
+        return shutdown
+    rospy = importlib.import_module("rospy")
+    msgs = importlib.import_module("sensor_msgs.msg")
+    if not rospy.core.is_initialized():
+        rospy.init_node(node_name, anonymous=True, disable_signals=True)
+    handles = [
+        rospy.Subscriber(topic, getattr(msgs, kind), cb, queue_size=queue, buff_size=2**24)
+        for topic, kind, cb, queue in subs
+    ]
+    return lambda: [h.unregister() for h in handles]

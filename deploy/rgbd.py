@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.camera import CameraError, image_msg_to_rgb
+from deploy.camera import CameraError, RosSubscription, image_msg_to_rgb, ros_subscribe
 
 log = logging.getLogger(__name__)
 
@@ -197,7 +197,7 @@ class RosRgbdCamera:
         errors = []
         for flavour in ("ros2", "ros1") if self.ros is None else (self.ros,):
             try:
-                (self._connect_ros2 if flavour == "ros2" else self._connect_ros1)()
+                self._shutdown = ros_subscribe(flavour, self.node_name, self._callbacks(), "rgbd")
                 return
             except ImportError as e:
                 errors.append(f"{flavour}: {e}")
@@ -208,43 +208,13 @@ class RosRgbdCamera:
             self._shutdown()
             self._shutdown = None
 
-    def _callbacks(self) -> list[tuple[str, str, Callable[[Any], None]]]:
+    def _callbacks(self) -> list[RosSubscription]:
         rgb, depth, info = self.topics
         return [
-            (rgb, "Image", self.on_rgb),
-            (depth, "Image", self.on_depth),
-            (info, "CameraInfo", self.on_info),
+            (rgb, "Image", self.on_rgb, 2),
+            (depth, "Image", self.on_depth, 2),
+            (info, "CameraInfo", self.on_info, 2),
         ]
-
-    def _connect_ros2(self) -> None:
-        rclpy = importlib.import_module("rclpy")
-        msgs = importlib.import_module("sensor_msgs.msg")
-        executors = importlib.import_module("rclpy.executors")
-        if not rclpy.ok():
-            rclpy.init()
-        node = rclpy.create_node(self.node_name)
-        for topic, kind, cb in self._callbacks():
-            node.create_subscription(getattr(msgs, kind), topic, cb, 2)
-        executor = executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        threading.Thread(target=executor.spin, name="ros2-rgbd", daemon=True).start()
-
-        def shutdown() -> None:
-            executor.shutdown()
-            node.destroy_node()
-
-        self._shutdown = shutdown
-
-    def _connect_ros1(self) -> None:
-        rospy = importlib.import_module("rospy")
-        msgs = importlib.import_module("sensor_msgs.msg")
-        if not rospy.core.is_initialized():
-            rospy.init_node(self.node_name, anonymous=True, disable_signals=True)
-        subs = [
-            rospy.Subscriber(topic, getattr(msgs, kind), cb, queue_size=2, buff_size=2**24)
-            for topic, kind, cb in self._callbacks()
-        ]
-        self._shutdown = lambda: [s.unregister() for s in subs]
 
 
 def _import(name: str, hint: str, module: Any) -> Any:
