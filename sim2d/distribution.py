@@ -22,6 +22,22 @@ Rules: ``uniform = [lo, hi]``, ``loguniform = [lo, hi]`` (lo > 0), ``signed = [l
 The optional ``scale`` multiplies the cable effects after drawing (as
 :meth:`InstrumentProfile.scaled` does). A bad file is refused naming the file, the field and the
 problem; a draw that leaves a field's allowed range is refused the same way, naming the draw.
+
+A family can also start from existing instruments: ``base`` names a profile (shipped name or
+path) or ``{ choice = [...] }`` of them, each draw copies one, ``[fields]`` may then override any
+field (or be empty), and ``randomise`` lists the error *directions* to draw afresh while every
+magnitude stays the base's::
+
+    [distribution]
+    name = "shipped"
+    base = { choice = ["A", "B", "C"] }
+    scale = { uniform = [1.0, 2.0] }
+    randomise = ["static_offset_mm", "roll_offset_phase_deg", "lag_axis_deg", "stretch", "skew_deg"]
+
+``randomise`` knows these fields: ``static_offset_mm`` (turned to a uniform direction, length
+kept), ``stretch`` and ``skew_deg`` (sign a coin flip), ``roll_offset_phase_deg`` (uniform in
+[0, 360)) and ``lag_axis_deg`` (uniform in [-90, 90): the dead band's axis has no sign).
+Files without ``base`` or ``randomise`` draw exactly what they drew before these keys existed.
 """
 
 from __future__ import annotations
@@ -43,6 +59,14 @@ _FIELDS = [
     f.name for f in dataclasses.fields(InstrumentProfile) if f.name not in ("name", "description")
 ]
 _VEC2 = {"static_offset_mm", "stretch_ref_mm"}
+#: The fields ``randomise`` may redraw, and how: a direction, a sign or an angle.
+DIRECTION_FIELDS = {
+    "static_offset_mm": "direction",
+    "stretch": "sign",
+    "skew_deg": "sign",
+    "roll_offset_phase_deg": "phase",
+    "lag_axis_deg": "axis",
+}
 
 
 class DistributionError(ProfileError):
@@ -84,6 +108,63 @@ class Rule:
         mag = float(rng.uniform(*a[0]))
         ang = math.radians(float(rng.uniform(*a[1])))
         return [mag * math.cos(ang), mag * math.sin(ang)]
+
+
+def _as_toml_value(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _redirect(field: str, value: Any, rng: np.random.Generator) -> Any:
+    """``value`` of a direction field with its direction drawn afresh, its magnitude kept."""
+    how = DIRECTION_FIELDS[field]
+    if how == "direction":
+        x, y = (0.0, 0.0) if value is None else (float(value[0]), float(value[1]))
+        mag, ang = math.hypot(x, y), math.radians(float(rng.uniform(0.0, 360.0)))
+        return [mag * math.cos(ang), mag * math.sin(ang)]
+    if how == "sign":
+        mag = abs(float(value or 0.0))
+        return mag if rng.uniform() < 0.5 else -mag
+    if how == "phase":
+        return float(rng.uniform(0.0, 360.0))
+    return float(rng.uniform(-90.0, 90.0))
+
+
+def _base_rule(path: str, v: Any) -> Rule:
+    """``base``: a profile name or path, or ``{ choice = [...] }`` of them, loaded now."""
+    from .profile import load_profile  # noqa: PLC0415 (profile imports nothing from here)
+
+    where = f"{path}: [distribution].base"
+    if isinstance(v, dict) and set(v) == {"choice"} and isinstance(v["choice"], list):
+        names = v["choice"]
+    elif isinstance(v, str):
+        names = [v]
+    else:
+        raise DistributionError(f"{where} must be a profile name/path or {{ choice = [...] }}")
+    if not names or not all(isinstance(n, str) and n for n in names):
+        raise DistributionError(f"{where} must list profile names or paths, got {names!r}")
+    here = Path(path).parent
+    profiles = []
+    for n in names:
+        rel = here / n
+        try:
+            profiles.append(load_profile(rel if n.endswith(".toml") and rel.is_file() else n))
+        except ProfileError as e:
+            raise DistributionError(f"{where}: {e}") from e
+    return Rule("choice", profiles) if len(profiles) > 1 else Rule("fixed", profiles[0])
+
+
+def _randomise(path: str, v: Any) -> tuple[str, ...]:
+    where = f"{path}: [distribution].randomise"
+    if not isinstance(v, list) or not all(isinstance(f, str) for f in v):
+        raise DistributionError(f"{where} must be a list of field names, got {v!r}")
+    bad = [f for f in v if f not in DIRECTION_FIELDS]
+    if bad:
+        raise DistributionError(
+            f"{where}: {bad} are not direction fields; expected some of {sorted(DIRECTION_FIELDS)}"
+        )
+    if len(set(v)) != len(v):
+        raise DistributionError(f"{where} lists a field twice: {v!r}")
+    return tuple(v)
 
 
 def _rule(where: str, field: str, v: Any) -> Rule:
@@ -132,14 +213,24 @@ class InstrumentDistribution:
     rules: dict[str, Rule]
     scale: Rule
     path: str = "<string>"
+    base: Rule | None = None  # "fixed" or "choice" over InstrumentProfile values
+    randomise: tuple[str, ...] = ()
 
     def draw(self, seed: int, index: int) -> InstrumentProfile:
         """Instrument ``index`` of the draws made with ``seed`` (independent of other indices)."""
         rng = np.random.default_rng([int(seed), int(index), 0x1D57])
-        values: dict[str, Any] = {f: self.rules[f].draw(rng) for f in _FIELDS if f in self.rules}
+        values: dict[str, Any] = {}
+        label = f"draw {index} of {self.name}"
+        if self.base is not None:
+            base: InstrumentProfile = self.base.draw(rng)
+            values = {f: _as_toml_value(getattr(base, f)) for f in _FIELDS}
+            label += f", from {base.name}"
+        values.update({f: self.rules[f].draw(rng) for f in _FIELDS if f in self.rules})
         factor = float(self.scale.draw(rng))
+        for f in self.randomise:  # after the magnitudes, so a file's other draws do not shift
+            values[f] = _redirect(f, values.get(f), rng)
         name = f"{self.name}-{seed}-{index:03d}"
-        lines = ["[instrument]", f'name = "{name}"', f'description = "draw {index} of {self.name}"']
+        lines = ["[instrument]", f'name = "{name}"', f'description = "{label}"']
         for k, v in values.items():
             lines.append(f"{k} = {v!r}")
         where = f"{self.path} (seed {seed}, index {index})"
@@ -165,10 +256,14 @@ def parse_distribution(text: str, path: str = "<string>") -> InstrumentDistribut
     extra = set(doc) - {"distribution", "fields"}
     if extra:
         raise DistributionError(f"{path}: unknown table(s) {sorted(extra)}")
-    head, fields = doc.get("distribution"), doc.get("fields")
+    head = doc.get("distribution")
+    fields = doc.get("fields", {} if isinstance(head, dict) and "base" in head else None)
     if not isinstance(head, dict) or not isinstance(fields, dict):
-        raise DistributionError(f"{path}: needs a [distribution] and a [fields] table")
-    unknown = set(head) - {"name", "description", "scale"}
+        raise DistributionError(
+            f"{path}: needs a [distribution] and a [fields] table ([fields] may be left out "
+            "when [distribution].base names the instruments to start from)"
+        )
+    unknown = set(head) - {"name", "description", "scale", "base", "randomise"}
     if unknown:
         raise DistributionError(f"{path}: unknown key(s) {sorted(unknown)} in [distribution]")
     name = head.get("name")
@@ -185,16 +280,24 @@ def parse_distribution(text: str, path: str = "<string>") -> InstrumentDistribut
     scale = _rule(f"{path}: [distribution].scale", "scale", head.get("scale", 1.0))
     if scale.kind not in ("fixed", "uniform", "loguniform", "choice"):
         raise DistributionError(f"{path}: [distribution].scale must be a number or a range")
-    dist = InstrumentDistribution(name, str(head.get("description", "")), rules, scale, path)
+    base = _base_rule(path, head["base"]) if "base" in head else None
+    randomise = _randomise(path, head.get("randomise", []))
+    dist = InstrumentDistribution(
+        name, str(head.get("description", "")), rules, scale, path, base, randomise
+    )
     # The extremes of every range must give valid profiles: check both ends once.
     _check_extremes(dist)
     return dist
 
 
 def _check_extremes(dist: InstrumentDistribution) -> None:
-    """Draw with every rule pinned at its low and at its high end, so a range that leaves a
-    field's allowed interval is refused when the file is loaded, not at draw 37."""
-    for end in (0, 1):
+    """Draw with every rule pinned at its low and at its high end (and from every base), so a
+    range that leaves a field's allowed interval is refused when the file is loaded, not at
+    draw 37."""
+    bases = [dist.base] if dist.base is None or dist.base.kind == "fixed" else [
+        Rule("fixed", b) for b in dist.base.args
+    ]  # fmt: skip
+    for end, base in ((e, b) for e in (0, 1) for b in bases):
         pinned: dict[str, Rule] = {}
         for k, r in dist.rules.items():
             if r.kind in ("uniform", "loguniform"):
@@ -210,7 +313,7 @@ def _check_extremes(dist: InstrumentDistribution) -> None:
             scale = Rule("fixed", scale.args[1])
         elif scale.kind == "choice":
             scale = Rule("fixed", max(scale.args))
-        dataclasses.replace(dist, rules=pinned, scale=scale).draw(0, end)
+        dataclasses.replace(dist, rules=pinned, scale=scale, base=base).draw(0, end)
 
 
 def load_distribution(name_or_path: str | Path) -> InstrumentDistribution:

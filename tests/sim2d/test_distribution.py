@@ -116,3 +116,87 @@ def test_sample_profiles_cli_writes_loadable_draws(tmp_path, capsys) -> None:
     written = capsys.readouterr().out.split()
     assert len(written) == 2 and all(load_profile(p).name.startswith("lnd-9-") for p in written)
     assert main(["sample-profiles", "lnd_1to2x", "--n", "0", "--out", str(tmp_path)]) == 1
+
+
+BASED = """
+[distribution]
+name = "s"
+base = {base}
+scale = {{ uniform = [1.0, 2.0] }}
+randomise = {randomise}
+{fields}
+"""
+
+
+def _based(base: str = '{ choice = ["A", "B", "C"] }', randomise: str = "[]", fields: str = ""):
+    return parse_distribution(BASED.format(base=base, randomise=randomise, fields=fields), "s.toml")
+
+
+def test_a_base_keeps_a_shipped_instruments_magnitudes_and_redraws_its_directions() -> None:
+    every = '["static_offset_mm", "roll_offset_phase_deg", "lag_axis_deg", "stretch", "skew_deg"]'
+    d = _based(randomise=every)
+    shipped = {n: load_profile(n) for n in "ABC"}
+    draws = d.draws(3, 60)
+    seen_bases, signs, angles = set(), set(), []
+    for p in draws:
+        base_name = p.description.split("from ")[1].split()[0]
+        b = shipped[base_name]
+        seen_bases.add(base_name)
+        factor = p.dead_band_mm / b.dead_band_mm
+        assert 1.0 <= factor <= 2.0
+        # every magnitude is the base's times one factor, only directions differ
+        assert p.friction_lag_mm == pytest.approx(b.friction_lag_mm * factor)
+        assert math.hypot(*p.static_offset_mm) == pytest.approx(
+            math.hypot(*b.static_offset_mm) * factor
+        )
+        assert abs(p.stretch) == pytest.approx(abs(b.stretch) * factor)
+        assert abs(p.skew_deg) == pytest.approx(abs(b.skew_deg) * factor)
+        assert p.lag_cross_ratio == b.lag_cross_ratio and p.stretch_ref_mm == b.stretch_ref_mm
+        assert -90.0 <= p.lag_axis_deg < 90.0 and 0.0 <= p.roll_offset_phase_deg < 360.0
+        signs.add((math.copysign(1, p.stretch), math.copysign(1, p.skew_deg)))
+        angles.append(math.degrees(math.atan2(p.static_offset_mm[1], p.static_offset_mm[0])))
+    assert seen_bases == {"A", "B", "C"}
+    assert len(signs) == 4  # both signs of stretch and skew, in every combination
+    assert np.histogram(angles, bins=4, range=(-180, 180))[0].min() >= 5  # any direction
+
+
+def test_a_base_without_randomise_draws_only_the_scale() -> None:
+    d = _based(base='"B"', fields="[fields]\nnoise_mm = 0.1\n")
+    b = load_profile("B")
+    p = d.draw(0, 0)
+    f = p.dead_band_mm / b.dead_band_mm
+    assert p.static_offset_mm == pytest.approx(tuple(f * v for v in b.static_offset_mm))
+    assert p.skew_deg == pytest.approx(f * b.skew_deg) and p.lag_axis_deg == b.lag_axis_deg
+    assert p.noise_mm == pytest.approx(0.1 * f)  # a [fields] entry overrides the base
+
+
+@pytest.mark.parametrize(
+    ("base", "randomise", "needle"),
+    [
+        ('"Z"', "[]", "no instrument profile 'Z'"),
+        ("3", "[]", "base must be"),
+        ("{ choice = [] }", "[]", "base must list"),
+        ('"A"', '["dead_band_mm"]', "not direction fields"),
+        ('"A"', '["stretch", "stretch"]', "twice"),
+        ('"A"', '"stretch"', "list of field names"),
+    ],
+)
+def test_bad_base_or_randomise_is_refused(base: str, randomise: str, needle: str) -> None:
+    with pytest.raises(DistributionError, match=needle):
+        _based(base=base, randomise=randomise)
+
+
+def test_files_without_base_draw_what_they_drew_before() -> None:
+    # Draw 0 of the shipped lnd_1to2x at seed 61000, as written before base/randomise existed.
+    p = load_distribution("lnd_1to2x").draw(61000, 0)
+    assert p.dead_band_mm == pytest.approx(1.0100705084109418, rel=1e-12)
+    assert p.static_offset_mm[0] == pytest.approx(-2.5365186809438893, rel=1e-12)
+
+
+def test_the_shipped_instrument_family_loads_and_runs(tmp_path) -> None:
+    d = load_distribution("shipped_1to2x")
+    assert d.base is not None and len(d.randomise) == 5
+    (path,) = write_draws(d, seed=4, n=1, out=tmp_path)
+    w = PegWorld(str(path), seed=0, render=False)
+    w.clock.sleep(0.5)
+    assert np.all(np.isfinite(w.judge.tip_error()))
