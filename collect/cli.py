@@ -242,9 +242,15 @@ def _protocol(a: argparse.Namespace) -> ProtocolConfig:
 
 def cmd_sim(a: argparse.Namespace) -> int:
     from collect.record import SimRecordConfig, record_sim
+    from collect.sim_backend import SimStageConfig
 
+    stage = None
+    if a.start_radius is not None:
+        if not (a.start_radius > 0 and a.start_radius <= 20):
+            raise cc.UsageError(f"--start-radius {a.start_radius}: expected 0 < MM <= 20")
+        stage = SimStageConfig(start_radius_mm=a.start_radius)
     cfg = SimRecordConfig(
-        out=Path(a.out), instrument=a.instrument or "A", protocol=_protocol(a),
+        out=Path(a.out), instrument=a.instrument or "A", protocol=_protocol(a), stage=stage,
         durable=a.durable, progress=not a.no_progress, allow_mixed=a.allow_mixed,
     )  # fmt: skip
     summary = record_sim(cfg)
@@ -296,6 +302,11 @@ def _add_sim(sub: Any) -> None:
     s = sub.add_parser("sim", help="the whole protocol on the simulator, scripted supervisor")
     _protocol_args(s, "profile name (A, B, C, ideal) or TOML path (A when not given)")
     s.add_argument("--durable", action="store_true", help="fsync every commit")
+    s.add_argument(
+        "--start-radius", type=float, default=None, metavar="MM",
+        help="each demonstration starts uniformly within this many mm of its goal "
+        "(default: the stage's, see collect.sim_backend.SimStageConfig)",
+    )  # fmt: skip
     cc.add_no_progress(s)
     cc.add_json(s, "the session summary")
     s.set_defaults(func=cmd_sim)

@@ -139,3 +139,14 @@ def test_cli_sim(tmp_path: Path, capsys) -> None:
     s = json.loads(capsys.readouterr().out)
     assert s["episodes"] == 2 and s["frames"]["pick"] > 0 and s["frames"]["place"] > 0
     assert main(["verify", str(out)]) == 0
+
+
+def test_cli_sim_start_radius_is_recorded_and_checked(tmp_path: Path, capsys) -> None:
+    from collect.store import DemoReader
+
+    out = tmp_path / "demos"
+    args = ["sim", "--out", str(out), "--reps", "1", "--pegs", "2", "--subtasks", "pick"]
+    assert main([*args, "--start-radius", "7.5", "--no-progress", "-q"]) == 0
+    assert DemoReader(out).attrs["producer"]["stage"]["start_radius_mm"] == 7.5
+    assert main([*args, "--start-radius", "0", "-q"]) == 2
+    assert "--start-radius" in capsys.readouterr().err
