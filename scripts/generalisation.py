@@ -1,13 +1,16 @@
 """IVS on instruments nobody tuned on: draws from an instrument distribution, UNCAL and IVS on each.
 
-    python scripts/generalisation.py --model data/ivs_A_k4.onnx [--distribution lnd_1to2x]
+    python scripts/generalisation.py --model data/ivs_A_k4.onnx [--distribution shipped_1to2x]
         [--n 20] [--draw-seed 61000] [--trials 10] [--seed 62000] [--out out/generalisation]
 
 Draws ``n`` instruments (``sim2d.distribution``; draw i of a seed is fixed, so the table names
 each instrument by seed and index and anyone can draw it again), runs UNCAL and IVS on each for
 ``trials`` trials (trial j on seed ``seed + j``), and writes ``generalisation.md`` (the table),
 ``generalisation.json`` and ``generalisation.png`` (transfer success against the instrument's
-UNCAL tip error after approach). Draw and trial seeds here are reporting seeds: tune on others.
+UNCAL tip error after approach). When the model carries the safety signal, the table also gives
+its precision and recall at predicting a failed pick or place (``--on-uncertain report``: the
+servo runs as usual and only records the flag). Draw and trial seeds here are reporting seeds:
+tune on others.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from tqdm import tqdm
 
 from deploy.eval import EvalConfig, evaluate
 from sim2d.distribution import load_distribution, write_draws
+from sim2d.profile import load_profile
 
 
 def run(args: argparse.Namespace) -> list[dict]:
@@ -27,7 +31,8 @@ def run(args: argparse.Namespace) -> list[dict]:
     paths = write_draws(dist, args.draw_seed, args.n, args.out / "instruments")
     rows = []
     for path in tqdm(paths, desc="instruments", unit="inst", disable=args.no_progress):
-        row: dict = {"instrument": path.stem, "profile": str(path)}
+        drawn_as = load_profile(path).description.partition(": ")[2] or "-"
+        row: dict = {"instrument": path.stem, "profile": str(path), "drawn_as": drawn_as}
         for policy in ("uncal", "ivs"):
             cfg = EvalConfig(
                 policy=policy,
@@ -39,6 +44,8 @@ def run(args: argparse.Namespace) -> list[dict]:
             s, _ = evaluate(cfg, progress=False)
             row[policy] = {
                 "transfer": s["transfer_success_rate"],
+                "pick_rate": s["pick_success_rate"],
+                "place_rate": s["place_success_rate"],
                 "transfers": f"{s['transfers_succeeded']}/{s['transfers_attempted']}",
                 "tip_error_mm": s["tip_error"]["all"]["mean_mm"],
                 "tip_error_p95_mm": s["tip_error"]["all"]["p95_mm"],
@@ -50,8 +57,24 @@ def run(args: argparse.Namespace) -> list[dict]:
                         "distance_mm": s[kind]["mean_correction_distance_mm"],
                         "timeouts": s[kind]["correction_timeouts"],
                     }
+            if policy == "ivs" and "uncertainty" in s:
+                row[policy]["uncertainty"] = s["uncertainty"]["all"]["confusion"]
         rows.append(row)
     return rows
+
+
+def signal_line(rows: list[dict]) -> str:
+    """The safety signal's precision / recall at predicting a failed subtask, over all rows."""
+    cm = [r["ivs"]["uncertainty"] for r in rows if "uncertainty" in r["ivs"]]
+    if not cm:
+        return "The model carries no safety signal."
+    tp, fp, fn = (sum(c[k] for c in cm) for k in ("tp", "fp", "fn"))
+    prec = f"{100 * tp / (tp + fp):.0f} %" if tp + fp else "undefined (nothing flagged)"
+    rec = f"{100 * tp / (tp + fn):.0f} %" if tp + fn else "undefined (no failures)"
+    return (
+        f"Safety signal over all IVS corrections: {tp + fp} flagged, {tp + fn} failed subtasks; "
+        f"precision {prec}, recall {rec} (tp {tp}, fp {fp}, fn {fn})."
+    )
 
 
 def table(rows: list[dict], args: argparse.Namespace) -> str:
@@ -62,16 +85,19 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
         "",
         f"Model: `{args.model}`. IVS at or above 97 % on {ok} of {len(rows)} instruments.",
         "",
-        "| instrument | UNCAL tip error mean / p95 mm | UNCAL transfer | IVS transfer "
+        signal_line(rows),
+        "",
+        "| instrument | drawn as | UNCAL tip error mean / p95 mm | UNCAL transfer | IVS transfer "
         "| IVS updates pick / place | IVS timeouts pick / place |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: r["uncal"]["tip_error_mm"]):
         u, v = r["uncal"], r["ivs"]
         upd = " / ".join(f"{v[k]['updates']:.1f}" if k in v else "-" for k in ("pick", "place"))
         tmo = " / ".join(str(v[k]["timeouts"]) if k in v else "-" for k in ("pick", "place"))
         lines.append(
-            f"| {r['instrument']} | {u['tip_error_mm']:.2f} / {u['tip_error_p95_mm']:.2f} | "
+            f"| {r['instrument']} | {r['drawn_as']} | "
+            f"{u['tip_error_mm']:.2f} / {u['tip_error_p95_mm']:.2f} | "
             f"{100 * u['transfer']:.1f} % ({u['transfers']}) | "
             f"{100 * v['transfer']:.1f} % ({v['transfers']}) | {upd} | {tmo} |"
         )
@@ -104,7 +130,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     ap.add_argument("--model", required=True, help="exported IVS ensemble (ONNX)")
-    ap.add_argument("--distribution", default="lnd_1to2x", help="name or TOML path")
+    ap.add_argument("--distribution", default="shipped_1to2x", help="name or TOML path")
     ap.add_argument("--n", type=int, default=20, help="instruments to draw")
     ap.add_argument("--draw-seed", type=int, default=61000, help="seed of the draws")
     ap.add_argument("--trials", type=int, default=10, help="trials per instrument and policy")

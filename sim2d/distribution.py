@@ -224,7 +224,7 @@ class InstrumentDistribution:
         if self.base is not None:
             base: InstrumentProfile = self.base.draw(rng)
             values = {f: _as_toml_value(getattr(base, f)) for f in _FIELDS}
-            label += f", from {base.name}"
+            label += f": {base.name}"
         values.update({f: self.rules[f].draw(rng) for f in _FIELDS if f in self.rules})
         factor = float(self.scale.draw(rng))
         for f in self.randomise:  # after the magnitudes, so a file's other draws do not shift
@@ -238,6 +238,9 @@ class InstrumentDistribution:
             prof = parse_profile("\n".join(lines) + "\n", where)
             if factor != 1.0:  # scaled, then checked again: the factor may leave a field's range
                 prof = prof.scaled(factor, name=name)
+                if self.base is not None:  # "draw 3 of shipped: B x1.40, directions redrawn"
+                    redrawn = ", directions redrawn" if self.randomise else ""
+                    prof = dataclasses.replace(prof, description=f"{label} x{factor:.2f}{redrawn}")
                 prof = parse_profile(prof.to_toml(), f"{where} x{factor:g}")
             return prof
         except ProfileError as e:

@@ -139,7 +139,7 @@ def test_a_base_keeps_a_shipped_instruments_magnitudes_and_redraws_its_direction
     draws = d.draws(3, 60)
     seen_bases, signs, angles = set(), set(), []
     for p in draws:
-        base_name = p.description.split("from ")[1].split()[0]
+        base_name = p.description.split(": ")[1].split()[0]
         b = shipped[base_name]
         seen_bases.add(base_name)
         factor = p.dead_band_mm / b.dead_band_mm
