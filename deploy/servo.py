@@ -6,7 +6,8 @@ One correction (paper section IV, "correction phase"):
         capture   frame = camera.read()                       (newest frame)
         preprocess crop = preprocess(frame.rgb, center_px)    (the shared deploy.preprocess)
         infer     out = policy.query(crop, subtask)           (ensemble: mean action, votes)
-        if out.terminate: stop
+        if out.terminate: stop   (confirm_ticks > 1: only once that many ticks in a row voted;
+                                  the tool holds still on an unconfirmed vote)
         command   robot.move_to(commanded_pose + step)         (non-blocking; the robot keeps
                                                                moving while the next frame is taken)
 
@@ -91,6 +92,10 @@ class ServoConfig:
     # "report" only counts it, "ignore" neither.
     on_uncertain: str = "report"
     uncertain_ticks: int = 3  # consecutive uncertain ticks before "hold" ends the correction
+    # Ticks in a row whose query votes to terminate before the correction ends (1 = the paper's
+    # rule: the first vote ends it). On a vote not yet confirmed the tool holds still, so the
+    # next frame looks at the same pose; a tick without a vote resets the count.
+    confirm_ticks: int = 1
 
     def __post_init__(self) -> None:
         for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s", "pace"):
@@ -107,9 +112,10 @@ class ServoConfig:
             raise ValueError(
                 f"ServoConfig.on_uncertain must be one of {ON_UNCERTAIN}, got {self.on_uncertain!r}"
             )
-        t = self.uncertain_ticks
-        if isinstance(t, bool) or not isinstance(t, int) or t < 1:
-            raise ValueError(f"ServoConfig.uncertain_ticks must be an integer >= 1, got {t!r}")
+        for name in ("uncertain_ticks", "confirm_ticks"):
+            t = getattr(self, name)
+            if isinstance(t, bool) or not isinstance(t, int) or t < 1:
+                raise ValueError(f"ServoConfig.{name} must be an integer >= 1, got {t!r}")
 
     def resolve(self, policy: object) -> ServoConfig:
         """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``)."""
@@ -126,7 +132,7 @@ class Tick:
     """One control tick of a correction (kept when ``record_trace``)."""
 
     t: float  # loop clock at the start of the tick
-    event: str  # "move", "terminate", "hold:<fault kind>", "hold:uncertain", "noop"
+    event: str  # "move", "terminate", "confirm", "hold:<fault kind>", "hold:uncertain", "noop"
     frame_seq: int | None = None
     votes: int | None = None
     action: tuple[float, float] | None = None  # mean action (mm)
@@ -275,6 +281,7 @@ class _Correction:
         self.consecutive_faults = 0
         self.uncertain_count = 0
         self.consecutive_uncertain = 0
+        self.consecutive_votes = 0
         self.max_disagreement: float | None = None
         self.max_ood: float | None = None
         self.last_fault: str | None = None
@@ -389,9 +396,14 @@ class _Correction:
                 )
                 return "uncertain"
             return None
-        if out.terminate:
+        self.consecutive_votes = self.consecutive_votes + 1 if out.terminate else 0
+        if out.terminate and self.consecutive_votes >= self.cfg.confirm_ticks:
             self._record(Tick(now, "terminate", frame.seq, out.votes, _pair(out.mean_action)))
             return "terminated"
+        if out.terminate:  # a vote to confirm on the next frame, from this pose
+            self.robot.hold()
+            self._record(Tick(now, "confirm", frame.seq, out.votes, _pair(out.mean_action)))
+            return None
         if self.abort.is_set():  # never command after an abort request
             return "aborted"
         with self.timer.section("command"):

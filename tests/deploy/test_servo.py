@@ -491,3 +491,38 @@ def test_visual_servo_correct() -> None:
     servo = VisualServo(GoalPolicy(robot), preprocess=identity_pre, clock=clock)
     res = servo.correct(robot, cam, (1.0, 2.0), "pick")
     assert res.outcome == "terminated" and math.isfinite(res.time_s)
+
+
+# --- confirmed termination ---------------------------------------------------------------
+
+
+def test_a_single_vote_is_not_enough_when_confirmation_is_asked() -> None:
+    # Queries 0-2 vote once each with a non-voting tick between; 5 and 6 vote in a row.
+    votes = {0, 2, 5, 6}
+    clock, robot, cam = setup()
+
+    def script(i: int) -> EnsembleOutput:
+        return vote(np.tile([1.0, 0.0], (4, 1)), np.full(4, 0.95 if i in votes else 0.05), 0.9, 3)
+
+    pol = GoalPolicy(robot, override=script)
+    res = correct(robot, cam, pol, clock, confirm_ticks=2, pace=1.0)
+    assert res.outcome == "terminated" and pol.queries == 7
+    events = [t.event for t in res.trace]
+    assert events == ["confirm", "move", "confirm", "move", "move", "confirm", "terminate"]
+    # the tool held still on each unconfirmed vote: no move was commanded on those ticks
+    assert res.updates == 3 and len(robot.moves) == 3
+    confirm_times = [t.t for t in res.trace if t.event == "confirm"]
+    assert all(any(abs(h - c) < 1e-9 for h in robot.holds) for c in confirm_times)
+
+
+def test_confirm_ticks_one_is_the_papers_first_vote_rule() -> None:
+    clock, robot, cam = setup()
+    pol = GoalPolicy(robot, override=lambda i: vote(np.zeros((4, 2)), np.full(4, 0.95), 0.9, 3))
+    res = correct(robot, cam, pol, clock, confirm_ticks=1)
+    assert res.outcome == "terminated" and pol.queries == 1 and res.updates == 0
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_confirm_ticks_must_be_a_positive_integer(bad) -> None:
+    with pytest.raises(ValueError, match="confirm_ticks"):
+        ServoConfig(confirm_ticks=bad)
