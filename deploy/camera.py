@@ -91,13 +91,19 @@ class CameraConfig:
 
 
 def load_camera_config(path: str | Path) -> CameraConfig:
-    """Read a ``CameraConfig`` from a TOML or JSON file; errors name the file and the field."""
+    """Read a ``CameraConfig`` from a TOML or JSON file; errors name the file and the field.
+    A registration TOML (a ``[registration]`` table, written by ``ivs-deploy register``) gives
+    its ``robot_to_px`` as the affine."""
     p = Path(path)
     text = p.read_text()
     if p.suffix == ".json":
         d = json.loads(text)
     else:
         d = tomllib.loads(text)
+    if "registration" in d:
+        from deploy.registration import load_registration
+
+        return CameraConfig(affine=load_registration(p).robot_to_px)
     return CameraConfig.from_dict(d, where=str(p))
 
 
@@ -127,6 +133,31 @@ class AffineMapping:
     def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
         uv = np.asarray(uv, dtype=float)
         return (uv - self.a[:, 2]) @ self._inv.T
+
+
+class MappedCamera:
+    """Any camera with its world->pixel mapping replaced by ``affine`` (a registered map).
+
+    ``read`` and every other attribute pass through to the wrapped camera; only
+    ``world_to_pixel`` / ``pixel_to_world`` (which centre the servo's crops) change. Used when a
+    registration (``ivs-deploy register``) gives a better map than the camera's own."""
+
+    def __init__(self, camera: Any, affine: Any) -> None:
+        self.inner = camera
+        self.mapping = AffineMapping(affine)
+        self.affine = self.mapping.a.copy()
+
+    def read(self) -> Any:
+        return self.inner.read()
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        return self.mapping.world_to_pixel(xy)
+
+    def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
+        return self.mapping.pixel_to_world(uv)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
 
 
 class _Newest:

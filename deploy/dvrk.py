@@ -42,7 +42,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,7 @@ from deploy.dvrk_connection import (  # noqa: F401  (re-exported: the adapter's 
     load_dvrk_config,
 )
 from deploy.interfaces import Camera, Clock, Pose
+from deploy.rgbd import RGBD_SPEC_HELP, RgbdHeightCamera, open_rgbd
 
 log = logging.getLogger(__name__)
 
@@ -328,6 +329,13 @@ class DvrkRobot:
         self._ready()
         return np.asarray(crtk_value(self.psm.measured_js()), dtype=float)
 
+    def jaw_angle(self) -> float:
+        """The measured jaw opening (rad) from ``psm.jaw.measured_js``, either convention.
+        Jaws closed on a block wall stay open by the wall's width; closed on nothing they go
+        past zero."""
+        self._ready()
+        return float(np.asarray(crtk_value(self.psm.jaw.measured_js()), dtype=float).ravel()[0])
+
     def servo_step(self, now: float | None = None) -> bool:
         """Advance the interpolator by hand (``threaded=False``); True while still moving."""
         _, _, interp = self._ready()
@@ -376,18 +384,27 @@ class HardwareConfig:
 
     dvrk_config: Path | None = None  # TOML with DvrkConfig fields; None: the defaults
     arm: str | None = None  # overrides the config's arm (PSM1 by default)
-    camera: str = "opencv:0"  # KIND:SOURCE, see deploy.camera.open_camera
+    camera: str = "opencv:0"  # KIND:SOURCE, see deploy.camera.open_camera and deploy.rgbd
     camera_config: Path | None = None  # TOML/JSON with the camera's world->pixel affine
+    #: registration TOML (``ivs-deploy register``): its robot_to_px replaces the affine, its
+    #: board frame enables trials through perception
+    registration: Path | None = None
 
 
 def build_hardware(cfg: HardwareConfig, clock: Clock | None = None) -> tuple[DvrkRobot, Camera]:
-    """Build (not connect) the dVRK robot and its camera."""
+    """Build (not connect) the dVRK robot and its camera (an RGB-D spec gives a
+    ``deploy.rgbd.RgbdHeightCamera``; the others an RGB camera)."""
     dcfg = load_dvrk_config(cfg.dvrk_config) if cfg.dvrk_config else DvrkConfig()
     if cfg.arm:
         dcfg = dvrk_config_from_dict(
             {**{f.name: getattr(dcfg, f.name) for f in fields(dcfg)}, "arm": cfg.arm}
         )
     cam_cfg = load_camera_config(cfg.camera_config) if cfg.camera_config else CameraConfig()
+    if cfg.registration is not None:
+        cam_cfg = replace(cam_cfg, affine=load_camera_config(cfg.registration).affine)
+    reader = open_rgbd(cfg.camera)
+    if reader is not None:
+        return DvrkRobot(dcfg), RgbdHeightCamera(reader, cam_cfg.affine)
     return DvrkRobot(dcfg), open_camera(cfg.camera, cam_cfg, clock)
 
 
@@ -399,12 +416,20 @@ def add_hardware_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     )
     g.add_argument("--arm", default=None, help="dVRK arm name, overrides the config (PSM1)")
     g.add_argument(
-        "--camera", default="opencv:0", help=CAMERA_SPEC_HELP + " (default: %(default)s)"
+        "--camera",
+        default="opencv:0",
+        help=f"{CAMERA_SPEC_HELP}; {RGBD_SPEC_HELP} (default: %(default)s)",
     )
     g.add_argument(
         "--camera-config",
         default=None,
-        help="TOML/JSON with the world->pixel affine (default: none)",
+        help="TOML/JSON with the world->pixel affine, or a registration TOML (default: none)",
+    )
+    g.add_argument(
+        "--registration",
+        default=None,
+        help="registration TOML from `ivs-deploy register`: the camera map and the board frame "
+        "(default: none)",
     )
     return parser
 
@@ -416,4 +441,5 @@ def hardware_config_from_args(args: argparse.Namespace) -> HardwareConfig:
         arm=args.arm,
         camera=args.camera,
         camera_config=Path(args.camera_config) if args.camera_config else None,
+        registration=Path(args.registration) if getattr(args, "registration", None) else None,
     )

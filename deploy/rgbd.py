@@ -118,6 +118,122 @@ def height_image(frame: RgbdFrame, camera_to_board: tuple[np.ndarray, np.ndarray
     return z.reshape(h, w).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class BoardPlane:
+    """The board plane in the camera frame: height above it = ``normal . p + offset_mm``."""
+
+    normal: np.ndarray  # (3,) unit, pointing towards the camera
+    offset_mm: float
+    inlier_fraction: float  # share of the sampled returns within the RANSAC distance
+
+
+def fit_board_plane(
+    frame: RgbdFrame,
+    inlier_mm: float = 1.0,
+    iterations: int = 200,
+    samples: int = 4000,
+    min_fraction: float = 0.3,
+    seed: int = 0,
+) -> BoardPlane:
+    """The largest plane among the depth's returns (the board fills most of a top-down view):
+    three-point RANSAC on ``samples`` random returns, then least squares on its inliers.
+    Raises ``CameraError`` when fewer than ``min_fraction`` of the returns lie on it."""
+    from deploy.registration_fit import backproject
+
+    k = frame.intrinsics
+    ok = np.flatnonzero(np.isfinite(frame.depth_mm).ravel())
+    if ok.size < 100:
+        raise CameraError("the depth image has (almost) no returns: no board plane")
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(ok, size=min(samples, ok.size), replace=False)
+    w = frame.depth_mm.shape[1]
+    uv = np.column_stack([pick % w, pick // w]).astype(float)
+    p = backproject(uv, frame.depth_mm.ravel()[pick], (k.fx, k.fy, k.cx, k.cy))
+    best = np.zeros(len(p), dtype=bool)
+    for _ in range(iterations):
+        a, b, c = p[rng.choice(len(p), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-9:
+            continue
+        n /= norm
+        inl = np.abs((p - a) @ n) < inlier_mm
+        if inl.sum() > best.sum():
+            best = inl
+    q = p[best]
+    if len(q) < 3 or best.mean() < min_fraction:
+        raise CameraError(
+            f"no board plane: the largest plane holds {100 * best.mean():.0f} % of the depth "
+            f"returns (at least {100 * min_fraction:.0f} % needed)"
+        )
+    centre = q.mean(axis=0)
+    n = np.linalg.svd(q - centre)[2][2]
+    if n[2] > 0:  # the camera looks along +z: the side facing it has a negative z component
+        n = -n
+    return BoardPlane(n, float(-n @ centre), float(best.mean()))
+
+
+@dataclass(frozen=True)
+class HeightFrame:
+    """An RGB-D frame as ``deploy.perception`` takes it: colour and height above the board."""
+
+    rgb: np.ndarray
+    t: float
+    seq: int
+    height: np.ndarray  # float32 (H, W) mm above the board plane, NaN = no return
+
+
+class RgbdHeightCamera:
+    """An RGB-D reader seen as the trial's camera: ``read()`` gives ``HeightFrame``s (the
+    height from the depth and the board plane, fitted on the first frame unless given) and
+    ``world_to_pixel`` maps robot-frame mm through ``affine`` (a registration's
+    ``robot_to_px``), which centres the servo's crops."""
+
+    def __init__(self, reader: Any, affine: Any, plane: BoardPlane | None = None) -> None:
+        from deploy.camera import AffineMapping
+
+        self.reader, self.plane = reader, plane
+        self.mapping = AffineMapping(affine)
+        self.affine = self.mapping.a.copy()
+        self._ray_dot: np.ndarray | None = None
+        self._last: HeightFrame | None = None
+
+    def connect(self) -> None:
+        self.reader.connect()
+
+    def disconnect(self) -> None:
+        self.reader.disconnect()
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        return self.mapping.world_to_pixel(xy)
+
+    def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
+        return self.mapping.pixel_to_world(uv)
+
+    def read(self) -> HeightFrame:
+        f = self.reader.read()
+        if self._last is not None and self._last.seq == f.seq:
+            return self._last
+        if self.plane is None:
+            self.plane = fit_board_plane(f)
+            log.info(
+                "board plane: normal %s, %.1f %% of returns on it",
+                np.round(self.plane.normal, 4),
+                100 * self.plane.inlier_fraction,
+            )
+        if self._ray_dot is None or self._ray_dot.shape != f.depth_mm.shape:
+            k = f.intrinsics
+            h, w = f.depth_mm.shape
+            vs, us = np.mgrid[0:h, 0:w]
+            n = self.plane.normal
+            self._ray_dot = (n[0] * (us - k.cx) / k.fx + n[1] * (vs - k.cy) / k.fy + n[2]).astype(
+                np.float32
+            )
+        height = f.depth_mm * self._ray_dot + np.float32(self.plane.offset_mm)
+        self._last = HeightFrame(f.rgb, f.t, f.seq, height.astype(np.float32))
+        return self._last
+
+
 class RosRgbdCamera:
     """The newest colour + depth pair (stamps within ``max_skew_s``) and the camera info."""
 
@@ -306,3 +422,28 @@ class ZividCamera:
         h, w = xyz.shape[:2]
         self._seq += 1
         return RgbdFrame(rgb, xyz[..., 2].copy(), Intrinsics(*self._k, w, h), t, self._seq, xyz)
+
+
+#: RGB-D camera specs (``KIND:SOURCE``) the dVRK backend opens through this module
+RGBD_KINDS = ("realsense", "zivid", "rgbd")
+RGBD_SPEC_HELP = (
+    "RGB-D: realsense, zivid, or rgbd:COLOUR_TOPIC,DEPTH_TOPIC,INFO_TOPIC (ROS, registered depth)"
+)
+
+
+def open_rgbd(spec: str) -> RosRgbdCamera | RealSenseCamera | ZividCamera | None:
+    """Build (not connect) the RGB-D reader a spec names, or None for a spec of another kind."""
+    kind, _, source = str(spec).partition(":")
+    kind = kind.strip().lower()
+    if kind not in RGBD_KINDS:
+        return None
+    if kind == "realsense":
+        return RealSenseCamera()
+    if kind == "zivid":
+        return ZividCamera()
+    topics = [t.strip() for t in source.split(",")]
+    if len(topics) != 3 or not all(t.startswith("/") for t in topics):
+        raise ValueError(
+            f"camera {spec!r}: rgbd needs three ROS topics, rgbd:/colour,/depth,/camera_info"
+        )
+    return RosRgbdCamera(*topics)

@@ -26,6 +26,8 @@ import numpy as np
 from .coarse import PEGS_MM, CoarseConfig, CoarsePolicy, PickPlan
 from .dvrk import HardwareConfig
 from .onnx_policy import MAX_LAMBDA_MM, MAX_RATE_HZ, MAX_SPEED_MM_S
+from .perception import PerceptionError
+from .registration import load_registration
 from .servo import ServoConfig, VisualServo
 from .timing import CycleTimer
 from .trial import pick, place, run_trial, summarize
@@ -114,6 +116,9 @@ class AbortableClock:
     def now(self) -> float:
         return self.inner.now()
 
+    def sleep(self, dt: float) -> None:
+        self.sleep_until(self.now() + dt)
+
     def sleep_until(self, t: float) -> None:
         if self.abort is not None and self.abort.is_set():
             raise Aborted("aborted")
@@ -190,9 +195,15 @@ class RobotSession:
             self.robot.hold()
 
     # --- the session interface ------------------------------------------------------------------
+    @property
+    def sees(self) -> bool:
+        """Whether this session localises blocks (the simulator, or the dVRK with an RGB-D
+        camera and a registration): trials and block-level subtasks need it."""
+        return self.perceive_fn is not None and self.referee is not None
+
     def check_subtask(self, *, kind: str, peg: int | None, block: int | None) -> None:
         """Refuse (``SubtaskRefused``) a subtask that cannot start now; called before the job."""
-        if self.world is None:
+        if not self.sees:
             if peg is None:
                 raise SubtaskRefused("on the dVRK a subtask needs the target peg id 'peg'", 422)
             return
@@ -202,16 +213,24 @@ class RobotSession:
                     f"the jaws hold block {self._held.block_id}: place it before the next pick"
                 )
             if block is None:
-                raise SubtaskRefused("on the simulator a pick needs the block id 'block'", 422)
+                raise SubtaskRefused(
+                    f"on the {self.backend} backend a pick needs the block id 'block'", 422
+                )
         elif self._held is None:
             raise SubtaskRefused("place needs a block in the jaws: run a pick first")
+        elif peg is None:
+            raise SubtaskRefused("place needs the target peg id 'peg'", 422)
 
     def run_trial(self, *, seed: int, abort: threading.Event) -> dict:
-        if self.world is None:
-            raise ValueError("full trials need the simulator backend (perception and referee)")
+        if not self.sees:
+            raise ValueError(
+                "full trials on the dVRK need an RGB-D camera and a registration with a board "
+                "frame (serve --registration FILE; docs/DEPLOY.md)"
+            )
 
         def go() -> dict:
-            self.world.reset(int(seed))
+            if self.world is not None:
+                self.world.reset(int(seed))
             t0 = time.perf_counter()
             trial = run_trial(
                 self.coarse,
@@ -223,6 +242,8 @@ class RobotSession:
             )
             self.counts["trials"] += 1
             s = summarize("ivs", self.backend, int(seed), [trial], time.perf_counter() - t0)
+            if trial.stopped:
+                return {"status": "stopped", "reason": trial.stopped, "summary": s}
             return {"status": "done", "summary": s}
 
         return self._job(abort, go)
@@ -232,8 +253,8 @@ class RobotSession:
     ) -> dict:
         def go() -> dict:
             self.counts["subtasks"] += 1
-            if self.world is None:
-                # dVRK: no block localisation here; correct and complete at the current pose.
+            if not self.sees:
+                # dVRK without perception: correct and complete at the current pose.
                 if peg is None:
                     raise ValueError("on the dVRK a subtask needs the target peg id")
                 corr = self._correct(kind, PEGS_MM[int(peg)], abort)
@@ -245,21 +266,33 @@ class RobotSession:
             if kind == "pick":
                 if block is None:
                     raise ValueError("pick needs a block id")
-                b = next((b for b in self.perceive_fn().blocks if b.block_id == int(block)), None)
+                try:
+                    seen = self.perceive_fn().blocks
+                except PerceptionError as e:
+                    return {"status": "stopped", "reason": f"perception refused a frame: {e}"}
+                b = next((b for b in seen if b.block_id == int(block)), None)
                 if b is None or b.peg_id is None:
-                    raise ValueError(f"block {block} is not on a peg")
-                sub, plan = pick(
-                    self.coarse, self.perceive_fn, self.referee, b.block_id, b.peg_id, corrector
-                )
+                    raise ValueError(f"block {block} is not seen on a peg")
+                try:
+                    sub, plan = pick(
+                        self.coarse, self.perceive_fn, self.referee, b.block_id, b.peg_id, corrector
+                    )
+                except PerceptionError as e:
+                    return {"status": "stopped", "reason": f"perception refused a frame: {e}"}
                 self._held = plan if sub.success else None
                 return {"status": "done", "success": sub.success, "correction": sub.correction}
             if self._held is None:
                 raise ValueError("place needs a block in the jaws: run a pick first")
             if peg is None:
                 raise ValueError("place needs a peg id")
-            sub = place(
-                self.coarse, self.perceive_fn, self.referee, self._held, int(peg), corrector
-            )
+            try:
+                sub = place(
+                    self.coarse, self.perceive_fn, self.referee, self._held, int(peg), corrector
+                )
+            except PerceptionError as e:  # refused before the drop: the block stays held
+                if self.robot.jaw_open():
+                    self._held = None
+                return {"status": "stopped", "reason": f"perception refused a frame: {e}"}
             self._held = None
             return {"status": "done", "success": sub.success, "correction": sub.correction}
 
@@ -284,10 +317,12 @@ class RobotSession:
 
     def close(self) -> None:
         self.robot.hold()
-        try:
-            self.robot.disconnect()
-        except Exception as e:  # pragma: no cover - best effort at shutdown
-            log.warning("disconnect failed: %s", e)
+        for what in (self.robot, self.camera):
+            try:
+                if callable(getattr(what, "disconnect", None)):
+                    what.disconnect()
+            except Exception as e:  # pragma: no cover - best effort at shutdown
+                log.warning("disconnect failed: %s", e)
 
 
 def build_session(cfg: SessionConfig) -> RobotSession:
@@ -319,7 +354,31 @@ def build_session(cfg: SessionConfig) -> RobotSession:
     from .clock import WallClock
     from .dvrk import build_hardware
 
+    hw = cfg.hardware or HardwareConfig()
     clock = WallClock()
-    robot, camera = build_hardware(cfg.hardware or HardwareConfig(), clock)
+    robot, camera = build_hardware(hw, clock)
     robot.connect()
-    return RobotSession("dvrk", robot, camera, clock, policy)
+    try:
+        camera.connect()
+        reg = load_registration(hw.registration) if hw.registration else None
+        return dvrk_session(robot, camera, clock, policy, reg)
+    except BaseException:
+        robot.disconnect()
+        raise
+
+
+def dvrk_session(
+    robot: Any, camera: Any, clock: Any, policy: Any, registration: Any = None
+) -> RobotSession:
+    """The dVRK session: with an RGB-D camera (``deploy.rgbd.RgbdHeightCamera``) and a
+    registration that has a board frame, trials and block subtasks run through perception
+    (``deploy.vision_trial``); otherwise subtasks correct at the current pose only."""
+    from .rgbd import RgbdHeightCamera
+    from .vision_trial import vision_trial_parts
+
+    if registration is None or not isinstance(camera, RgbdHeightCamera):
+        if registration is not None:
+            log.warning("the camera gives no depth: trials need an RGB-D camera")
+        return RobotSession("dvrk", robot, camera, clock, policy)
+    perceive, referee = vision_trial_parts(camera, registration, clock, robot)
+    return RobotSession("dvrk", robot, camera, clock, policy, perceive=perceive, referee=referee)

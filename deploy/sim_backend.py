@@ -6,6 +6,7 @@ import importlib.util
 from dataclasses import dataclass
 from typing import Any
 
+from .camera import MappedCamera
 from .interfaces import Camera, Clock, Robot
 
 SIM_INSTALL_HINT = "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
@@ -57,13 +58,16 @@ class SimSession:
     ) -> SimSession:
         """``perception``: "truth" (the judge's poses plus noise, the validated default) or
         "vision" (``deploy.perception`` on RGB-D frames through the camera profile ``camera``,
-        knowing only the nominal mapping, or the board->pixel ``prior`` of a registration)."""
+        knowing only the nominal mapping, or the board->pixel ``prior`` of a registration).
+        A ``prior`` also centres the servo's crops (``session.camera.world_to_pixel``) in place
+        of the nominal mapping: in the simulator the board frame is the robot frame."""
         if perception not in ("truth", "vision"):
             raise ValueError(f"perception must be 'truth' or 'vision', got {perception!r}")
         s = _sim2d()
         vision = perception == "vision"
         w = s.PegWorld(instrument, seed=seed, render=render or vision, camera=camera, depth=vision)
-        session = cls(w, w.robot, w.camera, w.clock, SimReferee(w.judge))
+        camera_ = w.camera if prior is None else MappedCamera(w.camera, prior)
+        session = cls(w, w.robot, camera_, w.clock, SimReferee(w.judge))
         if vision:
             from .perception import VisionPerceiver
 

@@ -2,7 +2,12 @@
 
 A transfer is a successful pick followed by a successful place. A failed pick or place ends that
 transfer and takes its block out of play, so a trial with failures has fewer than 12 transfers.
-Success is decided by a ``Referee``: the simulator's judge, or an operator on the real robot.
+Success is decided by a ``Referee``: the simulator's judge, or on the robot the camera and the
+jaw (``deploy.vision_trial.VisionReferee``).
+
+A block the perception does not report when its pick starts fails that pick before anything
+moves (``status: "not_seen"``). A frame the perception refuses (``PerceptionError``) stops the
+whole trial where it is: the robot holds and ``TrialResult.stopped`` says why.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import numpy as np
 
 from .coarse import CoarsePolicy, PickPlan, plan_pick
 from .interfaces import Clock
+from .perception import PerceptionError
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +78,13 @@ class TrialResult:
     seed: int
     transfers: list[TransferRecord]
     sim_time_s: float
+    stopped: str | None = None  # why the trial stopped early (a refused frame), or None
 
     def to_dict(self) -> dict:
         return {
             "seed": self.seed,
             "sim_time_s": self.sim_time_s,
+            "stopped": self.stopped,
             "transfers": [asdict(t) | {"success": t.success} for t in self.transfers],
         }
 
@@ -102,10 +110,15 @@ def pick(
     block_id: int,
     peg_id: int,
     corrector: Corrector | None = None,
-) -> tuple[SubtaskRecord, PickPlan]:
-    """Approach, correct and grasp ``block_id`` on ``peg_id``; the plan is what the place needs."""
+) -> tuple[SubtaskRecord, PickPlan | None]:
+    """Approach, correct and grasp ``block_id`` on ``peg_id``; the plan is what the place needs
+    (None when the block was not seen: the pick fails before anything moves)."""
     obs = perceive()
-    b = next(b for b in obs.blocks if b.block_id == block_id)
+    b = next((b for b in obs.blocks if b.block_id == block_id), None)
+    if b is None:
+        log.warning("pick: block %d is not seen; not attempted", block_id)
+        why = {"status": "not_seen", "reason": f"block {block_id} is not seen by the perception"}
+        return SubtaskRecord("pick", block_id, peg_id, False, why), None
     plan = plan_pick(block_id, b.x, b.y, b.yaw, coarse.cfg.preferred_roll)
     coarse.approach_pick(plan)
     corr = corrector("pick", peg_id, obs.pegs[peg_id]) if corrector else None
@@ -155,7 +168,7 @@ def run_transfer(
     sub, plan = pick(coarse, perceive, referee, block_id, src_peg, corrector)
     rec.subtasks.append(sub)
     rec.pick_ok = sub.success
-    if rec.pick_ok:
+    if rec.pick_ok and plan is not None:
         sub = place(coarse, perceive, referee, plan, dst_peg, corrector)
         rec.subtasks.append(sub)
         rec.place_ok = sub.success
@@ -172,26 +185,38 @@ def run_trial(
     corrector: Corrector | None = None,
     on_transfer: Callable[[TransferRecord], None] | None = None,
 ) -> TrialResult:
-    """One full trial on a scene whose blocks start on the left pegs (block i on left peg i)."""
+    """One full trial on a scene whose blocks start on the left pegs (block i on left peg i).
+
+    Raises ``ValueError`` before anything moves if a block is not on a left peg or a right peg
+    is taken; a frame the perception refuses later stops the trial (``stopped``)."""
     t_start = clock.now()
-    obs = perceive()
-    start = {b.block_id: b.peg_id for b in obs.blocks}
     transfers: list[TransferRecord] = []
+    try:
+        obs = perceive()
+    except PerceptionError as e:
+        coarse.robot.hold()
+        return TrialResult(seed, transfers, 0.0, f"perception refused the first frame: {e}")
+    start = {b.block_id: b.peg_id for b in obs.blocks}
+    off = sorted(p for p in start.values() if p not in LEFT_PEGS)
+    if off:
+        raise ValueError(f"a trial starts with the blocks on the left pegs; pegs {off} hold one")
     moved: list[tuple[int, int, int]] = []
-    for block_id in sorted(start):
-        src = start[block_id]
-        dst = RIGHT_PEGS[LEFT_PEGS.index(src)]
-        rec = run_transfer(coarse, clock, perceive, referee, block_id, src, dst, corrector)
-        transfers.append(rec)
-        if on_transfer:
-            on_transfer(rec)
-        if rec.success:
-            moved.append((block_id, dst, src))
-    for block_id, src, dst in moved:
-        rec = run_transfer(coarse, clock, perceive, referee, block_id, src, dst, corrector)
-        transfers.append(rec)
-        if on_transfer:
-            on_transfer(rec)
+    plan = [(b, start[b], RIGHT_PEGS[LEFT_PEGS.index(start[b])]) for b in sorted(start)]
+    try:
+        for back in (False, True):
+            for block_id, src, dst in moved if back else plan:
+                rec = run_transfer(coarse, clock, perceive, referee, block_id, src, dst, corrector)
+                transfers.append(rec)
+                if on_transfer:
+                    on_transfer(rec)
+                if rec.success and not back:
+                    moved.append((block_id, dst, src))
+    except PerceptionError as e:
+        coarse.robot.hold()
+        log.error("trial %d stopped: perception refused a frame: %s", seed, e)
+        return TrialResult(
+            seed, transfers, clock.now() - t_start, f"perception refused a frame: {e}"
+        )
     return TrialResult(seed, transfers, clock.now() - t_start)
 
 
@@ -224,5 +249,6 @@ def summarize(
         "mean_transfer_time_s": float(np.mean([tr.time_s for tr in ok])) if ok else 0.0,
         "sim_time_s": float(sum(t.sim_time_s for t in trials)),
         "wall_time_s": float(wall_time_s),
+        "stopped": [{"seed": t.seed, "reason": t.stopped} for t in trials if t.stopped],
     }
     return out
