@@ -210,6 +210,12 @@ class RgbdHeightCamera:
     def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
         return self.mapping.pixel_to_world(uv)
 
+    def colour(self) -> ColourView:
+        """The same camera for the visual servo, which needs colour only: frames from the
+        reader's ``read_rgb()`` where it has one (a 2-D capture is faster than a 3-D one),
+        else from ``read()``."""
+        return ColourView(self)
+
     def read(self) -> HeightFrame:
         f = self.reader.read()
         if self._last is not None and self._last.seq == f.seq:
@@ -422,6 +428,26 @@ class ZividCamera:
         h, w = xyz.shape[:2]
         self._seq += 1
         return RgbdFrame(rgb, xyz[..., 2].copy(), Intrinsics(*self._k, w, h), t, self._seq, xyz)
+
+
+class ColourView:
+    """``RgbdHeightCamera.colour()``: colour frames and the same world->pixel map."""
+
+    def __init__(self, camera: RgbdHeightCamera) -> None:
+        self.camera = camera
+        self._read = getattr(camera.reader, "read_rgb", None) or camera.reader.read
+
+    def read(self) -> Any:
+        return self._read()
+
+    def disconnect(self) -> None:
+        self.camera.disconnect()
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        return self.camera.world_to_pixel(xy)
+
+    def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
+        return self.camera.pixel_to_world(uv)
 
 
 #: RGB-D camera specs (``KIND:SOURCE``) the dVRK backend opens through this module

@@ -381,4 +381,6 @@ def dvrk_session(
             log.warning("the camera gives no depth: trials need an RGB-D camera")
         return RobotSession("dvrk", robot, camera, clock, policy)
     perceive, referee = vision_trial_parts(camera, registration, clock, robot)
-    return RobotSession("dvrk", robot, camera, clock, policy, perceive=perceive, referee=referee)
+    return RobotSession(
+        "dvrk", robot, camera.colour(), clock, policy, perceive=perceive, referee=referee
+    )

@@ -25,7 +25,7 @@ interface (``deploy.rgbd.RgbdFrame``: colour, depth along the optical axis, intr
   adapter's servo interpolation (``DvrkRobot(threaded=False)``) at ``servo_hz``.
 
 ``sim_dvrk_rig(...)`` builds the lot: the world, the connected ``DvrkRobot``, the camera and
-the clock. The simulator is imported only here (``deploy.sim_backend._sim2d``).
+the clock; ``registration_rig(rig)`` is what ``deploy.registration.register`` drives on it. The simulator is imported only here (``deploy.sim_backend._sim2d``).
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ import numpy as np
 from .dvrk import DvrkRobot
 from .dvrk_connection import DvrkConfig, PsmMapping
 from .fake_dvrk import FakeDvrk, FakeMoveHandle, FakePSM, Frame
+from .interfaces import Frame as CameraFrame
 from .interfaces import Pose
 from .rgbd import Intrinsics, RgbdFrame
 from .sim_backend import _sim2d
@@ -177,12 +178,21 @@ class SimRgbdCamera:
         h, w = world.camera.shape
         self.intrinsics = Intrinsics(f, f, w / 2.0, h / 2.0, int(w), int(h))
         self._last: tuple[int, RgbdFrame] | None = None
+        self._rgb: CameraFrame | None = None
 
     def connect(self) -> None:
         pass
 
     def disconnect(self) -> None:
         pass
+
+    def read_rgb(self) -> Any:
+        """The colour frame alone (no height rendered), as a 2-D capture."""
+        w = self.world
+        seq = int(math.floor(w.t * w.config.camera_fps + 1e-9))
+        if self._rgb is None or self._rgb.seq != seq:
+            self._rgb = CameraFrame(w.render(), seq / w.config.camera_fps, seq)
+        return self._rgb
 
     def read(self) -> RgbdFrame:
         f = self.world.camera.read()
@@ -253,3 +263,19 @@ def sim_dvrk_rig(
     return SimDvrkRig(
         world, fake, robot, SimRgbdCamera(world), SimDvrkClock(world, robot, cfg.servo_hz)
     )
+
+
+def registration_rig(rig: SimDvrkRig) -> Any:
+    """The ``deploy.registration.Rig`` that ``register`` drives on this setup: the adapter,
+    RGB-D frames (colour, height above the fitted board plane, depth, intrinsics) and
+    simulated time; the prior is the camera's nominal mapping (never the true one)."""
+    from .registration import Rig
+    from .rgbd import RgbdHeightCamera
+
+    heights = RgbdHeightCamera(rig.camera, rig.world.camera.affine)
+
+    def read() -> tuple[np.ndarray, Any, Any, Any]:
+        f = rig.camera.read()
+        return f.rgb, heights.read().height, f.depth_mm, f.intrinsics
+
+    return Rig(rig.robot, read, rig.clock.sleep, rig.clock.now, prior=rig.world.camera.affine)
