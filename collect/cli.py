@@ -282,7 +282,7 @@ def cmd_teleop(a: argparse.Namespace) -> int:
     cfg = TeleopConfig(
         out=Path(a.out), backend=a.backend, instrument=a.instrument or "A", protocol=_protocol(a),
         user=a.user, step_mm=a.step, view_png=Path(a.view) if a.view else None, dvrk=dvrk,
-        camera=a.camera, camera_config=Path(a.camera_config) if a.camera_config else None,
+        camera=a.camera, camera_config=_camera_config(a),
         allow_mixed=a.allow_mixed, dry_run=a.dry_run,
     )  # fmt: skip
     if a.dry_run and a.backend != "dvrk":
@@ -290,6 +290,14 @@ def cmd_teleop(a: argparse.Namespace) -> int:
     summary = record_teleop(cfg)
     cc.emit(summary, a.json, lambda: _session_table(summary))
     return 0
+
+
+def _camera_config(a: argparse.Namespace) -> Path | None:
+    """--camera-config or --registration (both name the file with the camera's affine)."""
+    if a.camera_config and a.registration:
+        raise cc.UsageError("give --camera-config or --registration, not both")
+    path = a.registration or a.camera_config
+    return Path(path) if path else None
 
 
 def _add_sim(sub: Any) -> None:
@@ -320,7 +328,15 @@ def _add_teleop(sub: Any) -> None:
         "without it the identity map is used",
     )  # fmt: skip
     s.add_argument("--camera", default="opencv:0", help="dvrk: " + CAMERA_SPEC_HELP)
-    s.add_argument("--camera-config", default=None, help="dvrk: TOML/JSON with the affine")
+    s.add_argument(
+        "--camera-config", default=None,
+        help="dvrk: TOML/JSON with the affine, or the registration TOML of `ivs-deploy register` "
+        "(its robot_to_px)",
+    )  # fmt: skip
+    s.add_argument(
+        "--registration", default=None,
+        help="dvrk: the registration TOML of `ivs-deploy register` (same as --camera-config FILE)",
+    )  # fmt: skip
     s.add_argument(
         "--dry-run", action="store_true",
         help="dvrk: record from the in-package fake arm (deploy.fake_dvrk), e.g. with --camera fake",

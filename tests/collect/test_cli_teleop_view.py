@@ -80,3 +80,23 @@ def test_dvrk_dry_run_records_from_the_fake_arm_and_fake_camera(tmp_path: Path) 
     assert s["session"]["complete"] and s["episodes"] == 1
     r = DemoReader(cfg.out)
     assert r.meta["instrument"] == ["dry-run"] and r.episode(0).data["rgb"].shape[1:] == (48, 64, 3)
+
+
+def test_dvrk_recorder_reads_a_registration_as_its_camera_map(tmp_path: Path, capsys) -> None:
+    import numpy as np
+
+    from collect.record import TeleopConfig, _open_camera
+    from deploy.registration import Registration, write_registration
+
+    r2p = np.array([[7.4, -0.1, 48.0], [-0.1, -7.4, 519.0]])
+    reg = Registration(r2p, 1.7, 0.23, 20, 80, "2026-01-01T00:00:00+00:00", "dvrk")
+    path = write_registration(reg, tmp_path / "registration.toml")
+    cfg = TeleopConfig(out=tmp_path / "s", backend="dvrk", instrument="x", camera="fake",
+                       camera_config=path)  # fmt: skip
+    cam = _open_camera(cfg)
+    assert np.allclose(
+        cam.world_to_pixel(np.array([10.0, 20.0])), r2p[:, :2] @ [10, 20] + r2p[:, 2]
+    )
+    args = ["teleop", "--backend", "dvrk", "--instrument", "x", "--out", str(tmp_path / "s"),
+            "--camera-config", str(path), "--registration", str(path)]  # fmt: skip
+    assert main(args) == 2 and "not both" in capsys.readouterr().err
