@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from .camera import MappedCamera
-from .interfaces import Camera, Clock, Robot
+from .interfaces import Camera, Clock, Frame, Robot
 
 SIM_INSTALL_HINT = "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
 
@@ -19,6 +22,34 @@ def _sim2d() -> Any:
     import sim2d
 
     return sim2d
+
+
+class SimColourCamera:
+    """The simulated camera read for colour only (no height image rendered): what the visual
+    servo needs, as a 2-D capture is on a real RGB-D camera. Frames are the same as
+    ``world.camera.read()``'s colour, frame for frame."""
+
+    def __init__(self, world: Any) -> None:
+        self.world = world
+        self._last: Frame | None = None
+
+    def read(self) -> Frame:
+        w = self.world
+        seq = int(math.floor(w.t * w.config.camera_fps + 1e-9))
+        if self._last is None or self._last.seq != seq:
+            self._last = Frame(w.render(), seq / w.config.camera_fps, seq)
+        return self._last
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        return self.world.camera.world_to_pixel(xy)
+
+    @property
+    def affine(self) -> np.ndarray:
+        return self.world.camera.affine
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.world.camera.shape
 
 
 class SimReferee:
@@ -66,7 +97,8 @@ class SimSession:
         s = _sim2d()
         vision = perception == "vision"
         w = s.PegWorld(instrument, seed=seed, render=render or vision, camera=camera, depth=vision)
-        camera_ = w.camera if prior is None else MappedCamera(w.camera, prior)
+        camera_ = SimColourCamera(w) if vision else w.camera  # the servo needs colour only
+        camera_ = camera_ if prior is None else MappedCamera(camera_, prior)
         session = cls(w, w.robot, camera_, w.clock, SimReferee(w.judge))
         if vision:
             from .perception import VisionPerceiver

@@ -39,10 +39,9 @@ import numpy as np
 from .dvrk import DvrkRobot
 from .dvrk_connection import DvrkConfig, PsmMapping
 from .fake_dvrk import FakeDvrk, FakeMoveHandle, FakePSM, Frame
-from .interfaces import Frame as CameraFrame
 from .interfaces import Pose
 from .rgbd import Intrinsics, RgbdFrame
-from .sim_backend import _sim2d
+from .sim_backend import SimColourCamera, _sim2d
 
 #: jaw angle (rad) where jaws closed on a block wall stop
 HELD_JAW_RAD = math.radians(8.0)
@@ -178,7 +177,7 @@ class SimRgbdCamera:
         h, w = world.camera.shape
         self.intrinsics = Intrinsics(f, f, w / 2.0, h / 2.0, int(w), int(h))
         self._last: tuple[int, RgbdFrame] | None = None
-        self._rgb: CameraFrame | None = None
+        self._colour = SimColourCamera(world)
 
     def connect(self) -> None:
         pass
@@ -188,11 +187,7 @@ class SimRgbdCamera:
 
     def read_rgb(self) -> Any:
         """The colour frame alone (no height rendered), as a 2-D capture."""
-        w = self.world
-        seq = int(math.floor(w.t * w.config.camera_fps + 1e-9))
-        if self._rgb is None or self._rgb.seq != seq:
-            self._rgb = CameraFrame(w.render(), seq / w.config.camera_fps, seq)
-        return self._rgb
+        return self._colour.read()
 
     def read(self) -> RgbdFrame:
         f = self.world.camera.read()
