@@ -70,7 +70,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
         f"Seeds {meta['seed']}..{meta['seed'] + meta['trials'] - 1} ({meta['trials']} trials "
         f"per cell), camera `{meta['camera']}` registered once (`ivs-deploy register --backend "
         f"sim --sim-camera {meta['camera']}`, sim seed {meta['registration_seed']}); "
-        f"model `{meta['model']}`.",
+        f"model `{meta['model']}` ({(meta['model_digest'] or '')[:19]}).",
         "",
         "| policy | instrument | truth: transfer | vision: transfer | vision - truth | "
         "truth pick / place | vision pick / place |",
@@ -142,8 +142,17 @@ def main() -> None:
         for p in a.policies.split(",")
         for i in a.instruments.split(",")
     ]
+    digest = next(
+        (
+            c["provenance"]["model"]["digest"]
+            for c in cells.values()
+            if c["provenance"].get("model")
+        ),
+        None,
+    )
     meta = {
-        "model": a.model,
+        "model": Path(a.model).name,
+        "model_digest": digest,
         "trials": a.trials,
         "seed": a.seed,
         "camera": a.camera,
