@@ -171,7 +171,7 @@ def test_eval_cli_with_vision_perception(tmp_path, capsys) -> None:
     assert s["provenance"]["perception"]["mode"] == "vision"
     assert s["provenance"]["perception"]["camera"] == "mount_left"
     assert s["transfers_attempted"] >= 6
-    assert deploy_main([*args, "--camera", "mount_left"]) == 2  # --camera without vision
+    assert deploy_main([*args, "--perception", "truth", "--camera", "mount_left"]) == 2
     assert "--perception vision" in capsys.readouterr().err
     assert deploy_main([*args, "--perception", "vision", "--camera", "no_such_mount"]) == 1
     assert "unknown camera profile" in capsys.readouterr().err

@@ -271,7 +271,7 @@ def test_cli_register_and_perceive(tmp_path) -> None:
     assert np.allclose(prior, load_registration(reg).board_to_px)
     session = SimSession.make("A", 0, perception="vision", camera="mount_right", prior=prior)
     assert np.allclose(session.vision.prior, prior) and len(session.perceive().blocks) == 6
-    assert main(["eval", "--registration", str(reg), "--trials", "1"]) == 2
+    assert main(["eval", "--perception", "truth", "--registration", str(reg), "--trials", "1"]) == 2
 
 
 def test_fit_samples_adds_the_3d_camera_pose_when_depth_is_given() -> None:

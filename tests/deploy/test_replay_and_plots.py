@@ -27,7 +27,8 @@ def test_eval_json_has_provenance_rows_and_plot(tmp_path: Path, assets_dir: Path
     model = assets_dir / "regress_A_k4.onnx"
     js, png = tmp_path / "e.json", tmp_path / "e.png"
     args = ["eval", "-q", "--policy", "ivs", "--model", str(model), "--instrument", "B",
-            "--trials", "1", "--seed", str(SEED), "--workers", "1", "--no-progress"]  # fmt: skip
+            "--trials", "1", "--seed", str(SEED), "--workers", "1", "--no-progress",
+            "--perception", "truth"]  # fmt: skip
     assert main([*args, "--json", str(js), "--plot", str(png)]) == 0
     table = capsys.readouterr().out
     assert "95 % CI" in table and "seeds with a failure" in table
@@ -47,7 +48,7 @@ def test_eval_json_has_provenance_rows_and_plot(tmp_path: Path, assets_dir: Path
     frame, video = tmp_path / "f.png", tmp_path / "t.png"
     replay = ["replay", "-q", "--policy", "ivs", "--model", str(model), "--instrument", "B",
               "--seed", str(SEED), "--out", str(video), "--frame", str(frame), "--period", "2",
-              "--width", "96", "--json", "-"]  # fmt: skip
+              "--width", "96", "--json", "-", "--perception", "truth"]  # fmt: skip
     assert main(replay) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["row"] == row and r["frames"] > 10
