@@ -281,8 +281,9 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--perception",
         choices=["truth", "vision"],
-        default="truth",
-        help="coarse planner's view: judge poses + noise, or RGB-D localisation (docs/PERCEPTION.md)",
+        default="vision",
+        help="coarse planner's view: RGB-D localisation, or the judge's poses + noise "
+        "(the view the README's tables were measured with; docs/PERCEPTION.md)",
     )
     p.add_argument(
         "--camera", default=None, help="camera profile (name or TOML) for --perception vision"

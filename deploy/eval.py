@@ -35,7 +35,9 @@ class EvalConfig:
     model: str | None = None  # ONNX ensemble (ivs)
     ensemble_size: int | None = None  # use the first K members (ivs)
     calibration: str | None = None  # ONNX calibration model (cal)
-    perception: str = "truth"  # "truth" (judge + noise) | "vision" (deploy.perception, RGB-D)
+    # "truth" (judge + noise; the scripts' tables) | "vision" (deploy.perception, RGB-D; the
+    # default of `ivs-deploy eval`, validated against truth in docs/PERCEPTION.md)
+    perception: str = "truth"
     camera: str | None = None  # camera profile name or TOML path (None = the nominal mount)
     registration: str | None = None  # vision: registration TOML whose board_to_px is the prior
     probe_tip_error: bool = True  # record true tip error at the end of each approach (sim only)

@@ -87,7 +87,7 @@ class SimSession:
         camera: str | None = None,
         prior: Any = None,
     ) -> SimSession:
-        """``perception``: "truth" (the judge's poses plus noise, the validated default) or
+        """``perception``: "truth" (the judge's poses plus noise) or
         "vision" (``deploy.perception`` on RGB-D frames through the camera profile ``camera``,
         knowing only the nominal mapping, or the board->pixel ``prior`` of a registration).
         A ``prior`` also centres the servo's crops (``session.camera.world_to_pixel``) in place
