@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from dataclasses import dataclass
 from typing import Any
 
-from .interfaces import Camera, Clock, Robot
+import numpy as np
+
+from .camera import MappedCamera
+from .interfaces import Camera, Clock, Frame, Robot
 
 SIM_INSTALL_HINT = "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
 
@@ -18,6 +22,34 @@ def _sim2d() -> Any:
     import sim2d
 
     return sim2d
+
+
+class SimColourCamera:
+    """The simulated camera read for colour only (no height image rendered): what the visual
+    servo needs, as a 2-D capture is on a real RGB-D camera. Frames are the same as
+    ``world.camera.read()``'s colour, frame for frame."""
+
+    def __init__(self, world: Any) -> None:
+        self.world = world
+        self._last: Frame | None = None
+
+    def read(self) -> Frame:
+        w = self.world
+        seq = int(math.floor(w.t * w.config.camera_fps + 1e-9))
+        if self._last is None or self._last.seq != seq:
+            self._last = Frame(w.render(), seq / w.config.camera_fps, seq)
+        return self._last
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        return self.world.camera.world_to_pixel(xy)
+
+    @property
+    def affine(self) -> np.ndarray:
+        return self.world.camera.affine
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.world.camera.shape
 
 
 class SimReferee:
@@ -55,15 +87,19 @@ class SimSession:
         camera: str | None = None,
         prior: Any = None,
     ) -> SimSession:
-        """``perception``: "truth" (the judge's poses plus noise, the validated default) or
+        """``perception``: "truth" (the judge's poses plus noise) or
         "vision" (``deploy.perception`` on RGB-D frames through the camera profile ``camera``,
-        knowing only the nominal mapping, or the board->pixel ``prior`` of a registration)."""
+        knowing only the nominal mapping, or the board->pixel ``prior`` of a registration).
+        A ``prior`` also centres the servo's crops (``session.camera.world_to_pixel``) in place
+        of the nominal mapping: in the simulator the board frame is the robot frame."""
         if perception not in ("truth", "vision"):
             raise ValueError(f"perception must be 'truth' or 'vision', got {perception!r}")
         s = _sim2d()
         vision = perception == "vision"
         w = s.PegWorld(instrument, seed=seed, render=render or vision, camera=camera, depth=vision)
-        session = cls(w, w.robot, w.camera, w.clock, SimReferee(w.judge))
+        camera_ = SimColourCamera(w) if vision else w.camera  # the servo needs colour only
+        camera_ = camera_ if prior is None else MappedCamera(camera_, prior)
+        session = cls(w, w.robot, camera_, w.clock, SimReferee(w.judge))
         if vision:
             from .perception import VisionPerceiver
 
