@@ -4,6 +4,7 @@
   ivs-deploy eval --policy ivs --model MODEL.onnx --trials 30 --seed 60000 --plot eval.png
   ivs-deploy replay --policy ivs --model MODEL.onnx --seed 60003 --out trial.mp4
   ivs-deploy plot out/uncal_A.json out/ivs_A.json --out success.png
+  ivs-deploy sweep sweeps/example.toml --out out/sweep_example [--engine ray]
   ivs-deploy serve --backend sim|dvrk --model MODEL.onnx
   ivs-deploy register --backend sim --sim-camera mount_left --out registration.toml
   ivs-deploy perceive --backend sim --camera mount_left --out overlay.png
@@ -23,6 +24,7 @@ from .daemon import add_serve_args
 from .dvrk import add_hardware_args
 from .eval import EvalConfig, evaluate
 from .stats import format_rate
+from .sweep_cli import add_sweep_args
 
 PROG = "ivs-deploy"
 
@@ -338,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     add_serve_args(sub)
+    add_sweep_args(sub)
 
     g = sub.add_parser("register", help="fit the camera<->robot map from a ball on the shaft")
     g.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")

@@ -161,10 +161,21 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
                     bar.update()
     if bar:
         bar.close()
+    summary = summarize_cell(cfg, results, time.perf_counter() - t0, prov)
+    return summary, [r[0] for r in results]
+
+
+def summarize_cell(
+    cfg: EvalConfig,
+    results: list[tuple[TrialResult, list[dict]]],
+    wall_time_s: float,
+    prov: dict,
+) -> dict:
+    """The summary of one cell from its trials and their tip-error probes, in seed order: rates,
+    intervals, corrections, uncertainty, per-trial rows and ``prov`` (see :func:`provenance`).
+    ``ivs-deploy eval`` and ``ivs-deploy sweep`` both summarise through this function."""
     trials = [r[0] for r in results]
-    summary = summarize(
-        cfg.policy, Path(cfg.instrument).stem, cfg.seed, trials, time.perf_counter() - t0
-    )
+    summary = summarize(cfg.policy, Path(cfg.instrument).stem, cfg.seed, trials, wall_time_s)
     probes = [p for r in results for p in r[1]]
     if probes:
         summary["tip_error"] = tip_error_stats(probes)
@@ -177,7 +188,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
     summary["trial_rows"] = [trial_row(t) for t in trials]
     summary["failed_seeds"] = [r["seed"] for r in summary["trial_rows"] if r["failures"]]
     summary["provenance"] = prov
-    return summary, trials
+    return summary
 
 
 def rate_intervals(summary: dict) -> dict:

@@ -80,6 +80,16 @@ class TrialResult:
             "transfers": [asdict(t) | {"success": t.success} for t in self.transfers],
         }
 
+    @classmethod
+    def from_dict(cls, d: dict) -> TrialResult:
+        """The inverse of :meth:`to_dict` (``success`` is derived, so it is dropped)."""
+        transfers = []
+        for t in d["transfers"]:
+            fields = {k: v for k, v in t.items() if k not in ("success", "subtasks")}
+            subs = [SubtaskRecord(**s) for s in t.get("subtasks", [])]
+            transfers.append(TransferRecord(**fields, subtasks=subs))
+        return cls(int(d["seed"]), transfers, float(d["sim_time_s"]))
+
 
 #: Correction outcomes after which the completion runs; after any other ("fault", "aborted",
 #: "uncertain", or one this runner does not know) the robot holds (fail safe).
