@@ -7,11 +7,13 @@
    separately trained k = 4 model (the IVS rows);
 3. record calibration motion (1800 samples, the sim's ground truth as fiducials) and fit CAL for
    A, B and C;
-4. evaluate on reporting seeds (REPORT_SEED + i, never used for tuning), both cores in use;
+4. evaluate the 18 cells on reporting seeds (REPORT_SEED + i, never used for tuning) as one
+   ``ivs-deploy sweep`` (all cores, or a Ray cluster with ``--engine ray``);
 5. write REPORT.md with each table beside the paper's, PNG plots, an image strip of one pick and
    one place correction, and a GIF of a full IVS trial.
 
-Every step is skipped when its output exists, so an interrupted run resumes. The same command on
+Every step is skipped when its output exists, and the sweep keeps every finished trial, so an
+interrupted run resumes (a changed model or changed code reruns the cells it affects). The same command on
 the same seeds gives the same tables (wall times aside).
 """
 
@@ -151,57 +153,63 @@ def calibrate(out: Path) -> dict[str, Path]:
     return cals
 
 
-def cell(out: Path, name: str, trials: int, **kw) -> dict:
-    """One evaluation cell, cached as JSON."""
-    from deploy.eval import EvalConfig, evaluate, write_json
-
-    path = out / "cells" / f"{name}.json"
-    if path.exists():
-        return json.loads(path.read_text())
-    log(f"evaluating {name} ({trials} trials)")
-    cfg = EvalConfig(trials=trials, seed=REPORT_SEED, **kw)
-    summary, trial_results = evaluate(cfg, progress=PROGRESS)
-    dists = {
-        k: [
-            s.correction["distance_mm"]
-            for t in trial_results
-            for tr in t.transfers
-            for s in tr.subtasks
-            if s.kind == k and s.correction
-        ]
-        for k in ("pick", "place")
-    }
-    summary["correction_distances_mm"] = dists
-    write_json(summary, path)
-    return summary
+INSTRUMENTS = ("A", "B", "C")
 
 
-def evaluate_all(out: Path, trials: int, models: dict[int, Path], cals: dict[str, Path]) -> dict:
+def paper_spec(models: dict[int, Path], cals: dict[str, Path], trials: int, seed: int):
+    """The paper's 18 evaluation cells as a sweep: UNCAL, CAL_A/B/C and IVS_A (k = 4) on A, B
+    and C, and the first k = 1, 2, 4, 8 members of the k = 8 model on A."""
+    from deploy.sweep_spec import Grid, SweepSpec
+
+    grids = (
+        Grid("uncal", "uncal", instrument=INSTRUMENTS),
+        Grid("cal", "cal", instrument=INSTRUMENTS, calibration=tuple(str(cals[i]) for i in cals)),
+        Grid("ivs4", "ivs", instrument=INSTRUMENTS, model=(str(models[4]),)),
+        Grid("ivs8", "ivs", instrument=("A",), model=(str(models[8]),), ensemble_size=(1, 2, 4, 8)),
+    )
+    return SweepSpec(trials, seed, grids, name="reproduce", base=Path.cwd(), path=__file__)
+
+
+def paper_cell(cell) -> tuple[tuple[str, str], str]:
+    """A sweep cell's key in the report's tables, and the name of its JSON under cells/."""
+    inst = cell.instrument
+    if cell.grid == "uncal":
+        return ("UNCAL", inst), f"uncal_{inst}"
+    if cell.grid == "cal":
+        cal = Path(cell.calibration).stem.removeprefix("cal_")
+        return (f"CAL_{cal}", inst), f"cal{cal}_{inst}"
+    if cell.grid == "ivs4":
+        return ("IVS", inst), f"ivs4_{inst}"
+    return (f"k{cell.ensemble_size}", inst), f"ivs8_k{cell.ensemble_size}_{inst}"
+
+
+def evaluate_all(
+    out: Path, trials: int, models: dict[int, Path], cals: dict[str, Path], engine: dict
+) -> dict:
+    """Every cell through ``ivs-deploy sweep`` (finished trials in ``out/sweep`` are reused),
+    each cell's summary also written as ``out/cells/<name>.json``."""
+    from deploy.eval import write_json
+    from deploy.sweep import SweepConfig, run_sweep
+
+    spec = paper_spec(models, cals, trials, REPORT_SEED)
+    log(f"evaluating {len(spec.grids)} grids, {trials} trials per cell")
+    r = run_sweep(SweepConfig(spec, out / "sweep", progress=PROGRESS, **engine))
     res: dict = {}
-    for inst in ("A", "B", "C"):
-        res[("UNCAL", inst)] = cell(out, f"uncal_{inst}", trials, policy="uncal", instrument=inst)
-        for cal, path in cals.items():
-            res[(f"CAL_{cal}", inst)] = cell(
-                out,
-                f"cal{cal}_{inst}",
-                trials,
-                policy="cal",
-                instrument=inst,
-                calibration=str(path),
-            )
-        res[("IVS", inst)] = cell(
-            out, f"ivs4_{inst}", trials, policy="ivs", instrument=inst, model=str(models[4])
-        )
-    for k in (1, 2, 4, 8):
-        res[(f"k{k}", "A")] = cell(
-            out,
-            f"ivs8_k{k}_A",
-            trials,
-            policy="ivs",
-            instrument="A",
-            model=str(models[8]),
-            ensemble_size=k,
-        )
+    for c in r.cells:
+        key, name = paper_cell(c.cell)
+        summary = dict(c.summary)
+        summary["correction_distances_mm"] = {
+            k: [
+                s.correction["distance_mm"]
+                for t in c.trials
+                for tr in t.transfers
+                for s in tr.subtasks
+                if s.kind == k and s.correction
+            ]
+            for k in ("pick", "place")
+        }
+        write_json(summary, out / "cells" / f"{name}.json")
+        res[key] = summary
     return res
 
 
@@ -605,6 +613,9 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=50, help="trials per evaluation cell")
     ap.add_argument("--epochs", type=int, default=None, help="override training epochs")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+    ap.add_argument("--engine", choices=["local", "ray"], default="local", help="sweep engine")
+    ap.add_argument("--address", default=None, help="ray: cluster address (see docs/SWEEP.md)")
+    ap.add_argument("--workers", type=int, default=0, help="parallel chunks (0 = all cores)")
     args = ap.parse_args()
     global PROGRESS
     PROGRESS = not args.no_progress
@@ -620,7 +631,8 @@ def main() -> int:
     for inst, path in cals.items():
         meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
         cal_reports[inst] = json.loads(meta["ivs_cal"])["report"]
-    res = evaluate_all(out, args.trials, models, cals)
+    engine = {"engine": args.engine, "address": args.address, "workers": args.workers}
+    res = evaluate_all(out, args.trials, models, cals, engine)
     plots(out, res)
     strip_and_gif(out, models[4])
     text = write_report(out, res, args.trials, cal_reports, time.perf_counter() - t0)

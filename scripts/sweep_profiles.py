@@ -59,7 +59,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.seed >= 50000 or args.cal_seed >= 50000:
         raise SystemExit("sweep seeds must be development seeds (< 50000)")
-    from deploy.eval import EvalConfig, evaluate
+    from deploy.sweep import SweepConfig, run_sweep
+    from deploy.sweep_spec import Grid, SweepSpec
 
     work = args.work or args.profiles / "_sweep"
     work.mkdir(parents=True, exist_ok=True)
@@ -73,27 +74,29 @@ def main() -> None:
     with ProcessPoolExecutor(2) as ex:
         for out, rep in ex.map(_calibrate, jobs):
             cal_err[Path(out).stem[4:]] = rep
-    table: dict[str, dict] = {}
-    for inst in args.names:
-        row = {}
-        s, _ = evaluate(
-            EvalConfig(policy="uncal", instrument=paths[inst], trials=args.trials, seed=args.seed),
-            progress=False,
-        )
-        row["UNCAL"] = s
-        for cal in args.names:
-            s, _ = evaluate(
-                EvalConfig(
-                    policy="cal",
-                    instrument=paths[inst],
-                    trials=args.trials,
-                    seed=args.seed,
-                    calibration=str(work / f"cal_{cal}.onnx"),
-                ),
-                progress=False,
-            )
-            row[f"CAL_{cal}"] = s
-        table[inst] = row
+    spec = SweepSpec(
+        trials=args.trials,
+        seed=args.seed,
+        grids=(
+            Grid("uncal", "uncal", instrument=tuple(paths.values())),
+            Grid(
+                "cal",
+                "cal",
+                instrument=tuple(paths.values()),
+                calibration=tuple(str(work / f"cal_{n}.onnx") for n in args.names),
+            ),
+        ),
+        name="profiles",
+        base=Path.cwd(),
+        path=__file__,
+    )
+    # Finished trials are kept in work/sweep: a rerun evaluates only what changed.
+    result = run_sweep(SweepConfig(spec, work / "sweep", progress=False))
+    name_of = {str(Path(p).resolve()): n for n, p in paths.items()}
+    table: dict[str, dict] = {n: {} for n in args.names}
+    for c in result.cells:
+        col = "UNCAL" if c.cell.policy == "uncal" else "CAL_" + Path(c.cell.calibration).stem[4:]
+        table[name_of[c.cell.instrument]][col] = c.summary
     cols = ["UNCAL"] + [f"CAL_{n}" for n in args.names]
     print(f"\n{args.trials} trials per cell, seeds {args.seed}+, {time.perf_counter() - t0:.0f} s")
     print("transfer % (paper)          " + "  ".join(f"{c:>14}" for c in cols))
