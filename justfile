@@ -102,6 +102,14 @@ snapshot:
 regress-model *args:
     {{py}} scripts/make_regress_model.py --data {{store}} {{args}}
 
+# A grid of eval cells from a TOML spec, resumable (docs/SWEEP.md); `--engine ray` for Ray.
+sweep spec="sweeps/example.toml" out="out/sweep_example" *args:
+    {{bin}}/ivs-deploy sweep {{spec}} --out {{out}} {{args}}
+
+# Wall time of reproduce's 19 cells per sweep engine (local 2 workers, ray 2, local 1).
+bench-sweep *args:
+    {{py}} scripts/bench_sweep.py --models out/reproduce {{args}}
+
 # The paper's four tables in the simulator, from an empty folder (about 30 min on 2 cores).
 reproduce *args:
     {{py}} scripts/reproduce.py --out out/reproduce --trials 50 {{args}}

@@ -2,7 +2,7 @@
 
     python scripts/bench_sweep.py --models out/reproduce --trials 10
 
-Runs reproduce's 18 cells (UNCAL, CAL_A/B/C and IVS_A k = 4 on A, B, C; k = 1, 2, 4, 8 on A)
+Runs reproduce's 19 cells (UNCAL, CAL_A/B/C and IVS_A k = 4 on A, B, C; k = 1, 2, 4, 8 on A)
 with ``--trials`` trials each, once per ``--runs`` entry (``engine:workers``), each into a fresh
 folder so nothing is reused, on development seeds. Prints, per run, the wall time (engine start
 included), the cost per 1000 trials, Ray's overhead against the local engine with as many

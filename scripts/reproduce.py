@@ -7,7 +7,7 @@
    separately trained k = 4 model (the IVS rows);
 3. record calibration motion (1800 samples, the sim's ground truth as fiducials) and fit CAL for
    A, B and C;
-4. evaluate the 18 cells on reporting seeds (REPORT_SEED + i, never used for tuning) as one
+4. evaluate the 19 cells on reporting seeds (REPORT_SEED + i, never used for tuning) as one
    ``ivs-deploy sweep`` (all cores, or a Ray cluster with ``--engine ray``);
 5. write REPORT.md with each table beside the paper's, PNG plots, an image strip of one pick and
    one place correction, and a GIF of a full IVS trial.
@@ -157,7 +157,7 @@ INSTRUMENTS = ("A", "B", "C")
 
 
 def paper_spec(models: dict[int, Path], cals: dict[str, Path], trials: int, seed: int):
-    """The paper's 18 evaluation cells as a sweep: UNCAL, CAL_A/B/C and IVS_A (k = 4) on A, B
+    """The paper's 19 evaluation cells as a sweep: UNCAL, CAL_A/B/C and IVS_A (k = 4) on A, B
     and C, and the first k = 1, 2, 4, 8 members of the k = 8 model on A."""
     from deploy.sweep_spec import Grid, SweepSpec
 
