@@ -105,3 +105,17 @@ def test_cli_refuses_a_bad_spec_in_one_line(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "omega applies to policy 'ivs' only" in err[0], err
     assert cli.main(["sweep", str(bad), "--out", str(tmp_path / "o"), "--address", "x:1"]) == 2
+
+
+def test_ray_engine_without_ray_says_what_to_install(monkeypatch, tmp_path: Path, capsys) -> None:
+    import sys
+
+    from deploy.sweep_ray import import_ray
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(ImportError, match=r"pip install 'ivs\[ray\]'"):
+        import_ray()
+    spec = tmp_path / "s.toml"
+    spec.write_text(HEAD + UNCAL)
+    assert cli.main(["sweep", str(spec), "--out", str(tmp_path / "o"), "--engine", "ray"]) == 1
+    assert "pip install 'ivs[ray]'" in capsys.readouterr().err
