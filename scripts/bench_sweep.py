@@ -57,9 +57,9 @@ def main() -> int:
     results = []
     reference = None
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
-        for run in args.runs:
+        for i, run in enumerate(args.runs):
             engine, workers = run.split(":")
-            out = Path(tmp) / run.replace(":", "_")
+            out = Path(tmp) / f"{i}_{engine}_{workers}"  # a fresh folder: nothing is reused
             load0 = os.getloadavg()[0]
             t0 = time.perf_counter()
             cfg = SweepConfig(
