@@ -2,7 +2,9 @@
 
     python scripts/reproduce.py --out out/reproduce [--trials 50]
 
-1. collect instrument A's 360 demonstrations (scripted supervisor);
+1. collect instrument A's 360 demonstrations (scripted supervisor) with the paper's protocol:
+   each starts within 5 mm of its goal (``ivs-collect sim``'s default is 8 mm, the setting that
+   generalises to instruments nobody tuned on, docs/WORLD.md; the reproduction keeps the paper's);
 2. train and export the ensemble: k = 8 (the ablation uses its first 1, 2, 4, 8 members) and a
    separately trained k = 4 model (the IVS rows);
 3. record calibration motion (1800 samples, the sim's ground truth as fiducials) and fit CAL for
@@ -34,6 +36,7 @@ REPORT_SEED = 80000  # reporting seeds: 80000 .. 80000 + trials - 1
 # The last run from an empty folder (2 cores, shared with other jobs while it ran).
 FRESH_RUN_MIN = "55.6 min, with other jobs sharing the 2 cores"
 DEMO_SEED = 100
+PAPER_START_RADIUS_MM = 5.0  # the paper: "a random position within 5 mm of the goal"
 CAL_SEEDS = {"A": 11, "B": 12, "C": 13}
 
 PAPER_T1 = {  # instrument A: pick %, place %, s per transfer, successes/attempts, transfer %
@@ -81,6 +84,8 @@ def collect_demos(out: Path, reps: int = 15) -> Path:
             str(reps),
             "--seed",
             str(DEMO_SEED),
+            "--start-radius",
+            str(PAPER_START_RADIUS_MM),
         )
     return store
 
