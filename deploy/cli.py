@@ -103,6 +103,11 @@ def _pct(v: float | None) -> str:
 
 def _eval_config(a: argparse.Namespace) -> EvalConfig:
     extra = {k: v for k, v in (("omega", a.omega), ("kappa", a.kappa)) if v is not None}
+    confirm = getattr(a, "confirm_ticks", None)
+    if confirm is not None:
+        if confirm < 1:
+            raise cc.UsageError(f"--confirm-ticks must be >= 1, got {confirm}")
+        extra["confirm_ticks"] = confirm
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":
@@ -279,6 +284,11 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ensemble-size", type=int, default=None, help="use the first K members")
     p.add_argument("--omega", type=float, default=None, help="termination threshold override")
     p.add_argument("--kappa", type=int, default=None, help="members that must agree override")
+    p.add_argument(
+        "--confirm-ticks", type=int, default=None, metavar="N",
+        help="a termination vote must hold on N frames in a row (default 1, the paper's rule; "
+        "docs/WORLD.md)",
+    )  # fmt: skip
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
     p.add_argument(
         "--perception",

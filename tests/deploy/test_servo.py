@@ -526,3 +526,15 @@ def test_confirm_ticks_one_is_the_papers_first_vote_rule() -> None:
 def test_confirm_ticks_must_be_a_positive_integer(bad) -> None:
     with pytest.raises(ValueError, match="confirm_ticks"):
         ServoConfig(confirm_ticks=bad)
+
+
+def test_eval_confirm_ticks_flag_reaches_the_servo_config(capsys) -> None:
+    import deploy.cli
+
+    assert deploy.cli.main(["eval", "--confirm-ticks", "0", "--trials", "1"]) == 2
+    assert "--confirm-ticks" in capsys.readouterr().err
+    base = ["eval", "--policy", "ivs", "--model", __file__]
+    a = deploy.cli.build_parser().parse_args([*base, "--confirm-ticks", "2"])
+    assert deploy.cli._eval_config(a).extra["confirm_ticks"] == 2
+    a = deploy.cli.build_parser().parse_args(base)
+    assert "confirm_ticks" not in deploy.cli._eval_config(a).extra  # the servo's default
