@@ -261,6 +261,7 @@ def cmd_perceive(a: argparse.Namespace) -> int:
     r = perceive_overlay(
         PerceiveConfig(
             out=a.out,
+            backend=a.backend,
             camera=a.camera,
             instrument=a.instrument,
             seed=a.seed,
@@ -369,8 +370,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=cmd_register)
 
     v = sub.add_parser("perceive", help="localise pegs and blocks in one frame, draw an overlay")
-    v.add_argument("--backend", choices=["sim"], default="sim", help="frame source")
-    v.add_argument("--camera", default=None, help="sim camera profile name or TOML")
+    v.add_argument(
+        "--backend", choices=["sim", "dvrk"], default="sim",
+        help="frame source: a rendered sim scene, or one frame of the robot's RGB-D camera",
+    )  # fmt: skip
+    v.add_argument(
+        "--camera", default=None,
+        help="sim: camera profile name or TOML; dvrk: realsense, zivid or rgbd:COLOUR,DEPTH,INFO",
+    )  # fmt: skip
     v.add_argument("--instrument", default="A", help="sim instrument profile")
     v.add_argument("--seed", type=int, default=0, help="sim scene seed")
     v.add_argument(

@@ -1,8 +1,9 @@
 """``ivs-deploy perceive``: run the RGB-D localisation on one frame and draw what it found.
 
-``perceive_overlay(cfg)`` takes one simulator frame (blocks on the left pegs, the tool parked
-above the board's far edge), runs ``deploy.perception.perceive_frame`` with the nominal
-board->pixel prior (or a registration's ``board_to_px``), and writes a PNG: the layout's pegs
+``perceive_overlay(cfg)`` takes one frame — on the simulator a rendered scene (blocks on the left
+pegs, the tool parked above the board's far edge), on the dVRK one frame of the RGB-D camera —
+runs ``deploy.perception.perceive_frame`` with the nominal board->pixel prior (sim) or a
+registration's ``board_to_px`` (required on the dVRK), and writes a PNG: the layout's pegs
 (green where their blob agreed with the fit, grey where hidden) with their ids, each block's
 outline and yaw, and the fit's residual. Returns what was found as a dict (mm, degrees).
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -19,12 +21,16 @@ import numpy as np
 from deploy import kit
 from deploy.perception import perceive_frame
 from deploy.registration_fit import apply_affine
+from deploy.rgbd import HeightFrame
 
 
 @dataclass(frozen=True)
 class PerceiveConfig:
     out: Path = Path("overlay.png")  # PNG to write
-    camera: str | None = None  # sim camera profile (None = default)
+    backend: str = "sim"  # "sim": a rendered frame; "dvrk": one frame of the RGB-D camera
+    # sim: camera profile (None = default); dvrk: the RGB-D camera spec (realsense, zivid,
+    # rgbd:COLOUR,DEPTH,INFO)
+    camera: str | None = None
     instrument: str = "A"  # sim instrument profile
     seed: int = 0  # sim scene seed
     registration: Path | None = None  # registration TOML whose board_to_px is the prior
@@ -60,20 +66,62 @@ def draw_overlay(rgb: np.ndarray, obs) -> np.ndarray:
     return img
 
 
-def perceive_overlay(cfg: PerceiveConfig) -> dict:
+def _sim_frame(cfg: PerceiveConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A rendered RGB-D frame of a sim scene (tool out of the way) and the nominal prior."""
     import sim2d
 
     world = sim2d.PegWorld(cfg.instrument, seed=cfg.seed, camera=cfg.camera, depth=True)
     world.stage.teleport_tool(sim2d.Pose(50.7, 72.0))
     frame = world.camera.read()
-    prior = world.camera.affine
-    if cfg.registration is not None:
-        from deploy.registration import load_registration
+    return frame.rgb, frame.height, world.camera.affine
 
-        reg = load_registration(cfg.registration)
-        if reg.board_to_px is None:
-            raise ValueError(f"{cfg.registration}: no board_to_px (register with depth)")
-        prior = reg.board_to_px
+
+def _rgbd_frame(cfg: PerceiveConfig, reader: Any | None) -> tuple[np.ndarray, np.ndarray]:
+    """One frame of the robot's RGB-D camera as colour and height above the board."""
+    from deploy.rgbd import RgbdHeightCamera, open_rgbd
+
+    if reader is None:
+        reader = open_rgbd(cfg.camera or "")
+    if reader is None:
+        raise ValueError(
+            f"perceive --backend dvrk needs an RGB-D camera (realsense, zivid or "
+            f"rgbd:COLOUR,DEPTH,INFO), got --camera {cfg.camera!r}"
+        )
+    cam = RgbdHeightCamera(reader, np.asarray(_registration(cfg).robot_to_px))
+    cam.connect()
+    try:
+        frame = cam.read()
+    finally:
+        cam.disconnect()
+    return frame.rgb, frame.height
+
+
+def _registration(cfg: PerceiveConfig):
+    from deploy.registration import load_registration
+
+    reg = load_registration(cfg.registration)
+    if reg.board_to_px is None:
+        raise ValueError(f"{cfg.registration}: no board_to_px (register with depth)")
+    return reg
+
+
+def perceive_overlay(cfg: PerceiveConfig, reader: Any | None = None) -> dict:
+    """Localise pegs and blocks in one frame and draw them on it (``cfg.out``). On the dVRK
+    backend the registration is required (its board map is the prior) and ``reader`` may be
+    an RGB-D reader already built (tests pass the simulator's); otherwise ``cfg.camera`` names
+    one."""
+    if cfg.backend == "dvrk":
+        if cfg.registration is None:
+            raise ValueError("perceive --backend dvrk needs --registration (ivs-deploy register)")
+        rgb, height = _rgbd_frame(cfg, reader)
+        prior = _registration(cfg).board_to_px
+    elif cfg.backend == "sim":
+        rgb, height, prior = _sim_frame(cfg)
+        if cfg.registration is not None:
+            prior = _registration(cfg).board_to_px
+    else:
+        raise ValueError(f"perceive: unknown backend {cfg.backend!r} (sim or dvrk)")
+    frame = HeightFrame(rgb, 0.0, 0, height)
     obs = perceive_frame(frame.rgb, frame.height, prior)
     img = draw_overlay(frame.rgb, obs)
     out = Path(cfg.out)

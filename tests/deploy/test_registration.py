@@ -324,3 +324,33 @@ def test_register_over_fake_dvrk_with_an_rgbd_camera_fits_the_3d_pose() -> None:
     rr, tt = reg.camera_to_robot
     assert np.allclose(rr, r, atol=2e-3) and np.allclose(tt, t, atol=1.0)
     assert reg.rms_3d_mm < 0.1 and "3-D" not in reg.notes
+
+
+def test_perceive_on_the_dvrk_backend_reads_one_rgbd_frame(tmp_path) -> None:
+    import sim2d
+    from deploy.overlay import PerceiveConfig, perceive_overlay
+    from deploy.registration import Registration, write_registration
+    from deploy.sim_dvrk import SimRgbdCamera
+
+    world = sim2d.PegWorld("A", seed=3, camera="mount_right", depth=True)
+    world.stage.teleport_tool(sim2d.Pose(50.7, 72.0))
+    a = np.asarray(world.judge.camera_affine())  # a registration that found the true map
+    ident = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    reg = Registration(
+        a, 0.1, 0.01, 12, 24, "2026-01-01T00:00:00Z", "dvrk",
+        board_to_px=a, board_residual_mm=0.02, board_to_robot=ident,
+    )  # fmt: skip
+    path = write_registration(reg, tmp_path / "r.toml")
+    cfg = PerceiveConfig(out=tmp_path / "o.png", backend="dvrk", registration=path)
+    found = perceive_overlay(cfg, reader=SimRgbdCamera(world))
+    truth = {b.peg_id for b in world.judge.blocks() if b.peg_id is not None}
+    assert len(found["pegs_seen"]) == 12 and {b["peg_id"] for b in found["blocks"]} == truth
+    assert cv2.imread(str(tmp_path / "o.png")).shape == (544, 832, 3)
+    with pytest.raises(ValueError, match="needs --registration"):
+        perceive_overlay(PerceiveConfig(out=tmp_path / "x.png", backend="dvrk"))
+    with pytest.raises(ValueError, match="needs an RGB-D camera"):
+        perceive_overlay(
+            PerceiveConfig(
+                out=tmp_path / "x.png", backend="dvrk", camera="opencv:0", registration=path
+            )
+        )
