@@ -148,6 +148,9 @@ class Handler(BaseHTTPRequestHandler):
         if self.request_version == "HTTP/0.9":  # always answer with a status line and headers
             self.request_version = "HTTP/1.0"
         data = (json.dumps(body, allow_nan=False, default=str) + "\n").encode()
+        # Counted before the write: a client that reads /metrics right after this response must
+        # see it counted (counting after the write raced with the client's next request).
+        self.daemon.count(status)
         try:
             self.connection.settimeout(self.daemon.cfg.request_timeout_s)
             self.send_response(status)
@@ -162,7 +165,6 @@ class Handler(BaseHTTPRequestHandler):
                 self.wfile.write(data)
         except (OSError, ValueError):  # the client is gone (or its socket already closed)
             self.daemon.count_event("client_gone")
-        self.daemon.count(status)
         path = self.path if len(self.path) <= 200 else self.path[:200] + "..."
         log.info(
             "request",
