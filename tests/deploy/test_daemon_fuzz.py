@@ -104,7 +104,8 @@ def test_burst_of_200_connections_keeps_health_fast(daemon: Daemon) -> None:
 
 
 def test_connection_cap_answers_503_quickly_and_reserves_health() -> None:
-    cfg = ServeConfig(port=0, max_connections=3, reserve_connections=1, request_deadline_s=3.0)
+    # The idle sockets must outlive the test's sleeps on a loaded machine: a long deadline.
+    cfg = ServeConfig(port=0, max_connections=3, reserve_connections=1, request_deadline_s=20.0)
     d = Daemon(cfg, RecordingSession()).start()
     idle = []
     try:
@@ -115,8 +116,15 @@ def test_connection_cap_answers_503_quickly_and_reserves_health() -> None:
         assert http_get(port, "/health")[0] == 200  # on the reserve
         status, body = http_get(port, "/status")
         assert status == 503 and b"over capacity" in body
+        # The reserve slot comes back when the /status handler thread has closed its socket,
+        # just after the client has its answer: wait for it before the next connection.
+        before = d.metrics()["daemon"]["connections"].get("over_capacity_reserve", 0)
+        time.sleep(0.5)
         idle.append(socket.create_connection(d.address, timeout=5))  # takes the reserve
-        time.sleep(0.2)
+        deadline = time.monotonic() + 5.0
+        while d.metrics()["daemon"]["connections"].get("over_capacity_reserve", 0) <= before:
+            assert time.monotonic() < deadline, "the idle connection never took the reserve"
+            time.sleep(0.01)
         t = time.monotonic()
         status, body = http_get(port, "/health")
         assert status == 503 and b"too many connections" in body
