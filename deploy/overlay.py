@@ -21,7 +21,6 @@ import numpy as np
 from deploy import kit
 from deploy.perception import perceive_frame
 from deploy.registration_fit import apply_affine
-from deploy.rgbd import HeightFrame
 
 
 @dataclass(frozen=True)
@@ -76,7 +75,9 @@ def _sim_frame(cfg: PerceiveConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return frame.rgb, frame.height, world.camera.affine
 
 
-def _rgbd_frame(cfg: PerceiveConfig, reader: Any | None) -> tuple[np.ndarray, np.ndarray]:
+def _rgbd_frame(
+    cfg: PerceiveConfig, robot_to_px: np.ndarray, reader: Any | None
+) -> tuple[np.ndarray, np.ndarray]:
     """One frame of the robot's RGB-D camera as colour and height above the board."""
     from deploy.rgbd import RgbdHeightCamera, open_rgbd
 
@@ -87,7 +88,7 @@ def _rgbd_frame(cfg: PerceiveConfig, reader: Any | None) -> tuple[np.ndarray, np
             f"perceive --backend dvrk needs an RGB-D camera (realsense, zivid or "
             f"rgbd:COLOUR,DEPTH,INFO), got --camera {cfg.camera!r}"
         )
-    cam = RgbdHeightCamera(reader, np.asarray(_registration(cfg).robot_to_px))
+    cam = RgbdHeightCamera(reader, np.asarray(robot_to_px))
     cam.connect()
     try:
         frame = cam.read()
@@ -113,17 +114,17 @@ def perceive_overlay(cfg: PerceiveConfig, reader: Any | None = None) -> dict:
     if cfg.backend == "dvrk":
         if cfg.registration is None:
             raise ValueError("perceive --backend dvrk needs --registration (ivs-deploy register)")
-        rgb, height = _rgbd_frame(cfg, reader)
-        prior = _registration(cfg).board_to_px
+        reg = _registration(cfg)
+        rgb, height = _rgbd_frame(cfg, reg.robot_to_px, reader)
+        prior = reg.board_to_px
     elif cfg.backend == "sim":
         rgb, height, prior = _sim_frame(cfg)
         if cfg.registration is not None:
             prior = _registration(cfg).board_to_px
     else:
         raise ValueError(f"perceive: unknown backend {cfg.backend!r} (sim or dvrk)")
-    frame = HeightFrame(rgb, 0.0, 0, height)
-    obs = perceive_frame(frame.rgb, frame.height, prior)
-    img = draw_overlay(frame.rgb, obs)
+    obs = perceive_frame(rgb, height, prior)
+    img = draw_overlay(rgb, obs)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
