@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from .profile import InstrumentProfile, ProfileError, parse_profile
+from .profile import InstrumentProfile, ProfileError, load_profile, parse_profile
 
 DIST_DIR = Path(__file__).with_name("profiles") / "distributions"
 _RULES = ("uniform", "loguniform", "signed", "choice", "polar")
@@ -131,8 +131,6 @@ def _redirect(field: str, value: Any, rng: np.random.Generator) -> Any:
 
 def _base_rule(path: str, v: Any) -> Rule:
     """``base``: a profile name or path, or ``{ choice = [...] }`` of them, loaded now."""
-    from .profile import load_profile  # noqa: PLC0415 (profile imports nothing from here)
-
     where = f"{path}: [distribution].base"
     if isinstance(v, dict) and set(v) == {"choice"} and isinstance(v["choice"], list):
         names = v["choice"]
