@@ -397,11 +397,11 @@ class _Correction:
                 return "uncertain"
             return None
         self.consecutive_votes = self.consecutive_votes + 1 if out.terminate else 0
-        if out.terminate and self.consecutive_votes >= self.cfg.confirm_ticks:
-            self._record(Tick(now, "terminate", frame.seq, out.votes, _pair(out.mean_action)))
-            return "terminated"
-        if out.terminate:  # a vote to confirm on the next frame, from this pose
-            self.robot.hold()
+        if out.terminate:
+            if self.consecutive_votes >= self.cfg.confirm_ticks:
+                self._record(Tick(now, "terminate", frame.seq, out.votes, _pair(out.mean_action)))
+                return "terminated"
+            self.robot.hold()  # a vote to confirm on the next frame, from this pose
             self._record(Tick(now, "confirm", frame.seq, out.votes, _pair(out.mean_action)))
             return None
         if self.abort.is_set():  # never command after an abort request
