@@ -1,6 +1,6 @@
 """``ivs-train``: a thin command line over ``train.fit.fit`` and ``train.export.export``.
 
-  ivs-train fit --data STORE --out RUN_DIR [--ensemble K --epochs E --seed S ...]
+  ivs-train fit --data STORE --out RUN_DIR [--ensemble K --epochs E --seed S --device D ...]
   ivs-train export --run RUN_DIR --out MODEL.onnx [--omega W --kappa K]
   ivs-train calibrate --data CAL.npz --out CAL.onnx
 
@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 from deploy import cli_common as cc
 from deploy.preprocess import PreprocessConfig
 from train.dataset import AugmentConfig
+from train.device import DEVICES, PRECISIONS
 from train.model import ModelConfig
 
 if TYPE_CHECKING:
@@ -51,7 +52,19 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--batch-size", type=int, default=None, help="frames per member per step")
     f.add_argument("--lr", type=float, default=None, help="learning rate (None: FitConfig's)")
     f.add_argument("--mu", type=float, default=None, help="termination loss weight")
-    f.add_argument("--threads", type=int, default=None, help="torch threads")
+    f.add_argument("--threads", type=int, default=None, help="torch threads (CPU)")
+    f.add_argument(
+        "--device",
+        choices=DEVICES,
+        default="auto",
+        help="where to train: auto = CUDA when torch sees a GPU, else the CPU",
+    )
+    f.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="step precision: auto = fp32 on the CPU, bf16 (or fp16 + gradient scaling) on CUDA",
+    )
     f.add_argument("--channels", type=_ints, default=None, help="conv channels, e.g. 16,32,64,64")
     f.add_argument("--hidden", type=int, default=None, help="dense head width")
     f.add_argument("--dropout", type=float, default=None, help="dense dropout (None: model's)")
@@ -138,6 +151,8 @@ def build_fit_config(a: argparse.Namespace) -> FitConfig:
         progress=not a.no_progress,
         resume=not a.fresh,
         skip_bad_episodes=a.skip_bad_episodes,
+        device=a.device,
+        precision=a.precision,
         **pick(
             epochs=a.epochs,
             batch_size=a.batch_size,

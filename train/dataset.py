@@ -31,12 +31,14 @@ from train.model import SUBTASKS
 
 log = logging.getLogger(__name__)
 
+NOISE_BANK = 1 << 23  # standard normal values in an Augmenter's noise bank (32 MiB)
+
 __all__ = [
     "AugmentConfig",
+    "Augmenter",
     "DemoData",
     "DemoSource",
     "Split",
-    "augment",
     "load_demos",
     "open_store",
     "split_episodes",
@@ -224,30 +226,72 @@ class AugmentConfig:
     noise: float = 4.0  # Gaussian pixel noise, sigma drawn per image in [0, noise]
 
 
-def augment(
-    x: torch.Tensor, cfg: AugmentConfig, background: tuple[int, int, int], gen: torch.Generator
-) -> torch.Tensor:
+class Augmenter:
     """Photometric augmentation of uint8 crops (..., S, S, 3) -> float32 in [0, 255].
 
-    Pixels that are exactly the background colour (padding, colour-cropped) stay untouched,
-    as they are at deploy time.
+    Per image: contrast about the image mean, brightness, a per-channel gain, an additive shift
+    and Gaussian pixel noise of a per-image sigma, clamped to [0, 255]. Pixels that are exactly
+    the background colour (padding, colour-cropped) stay untouched, as they are at deploy time.
+
+    The noise is read from a bank of standard normal values drawn once (at the first call, from
+    ``gen``): each image adds ``sigma`` times a window of the bank that starts at a random
+    offset. Drawing fresh Gaussian noise for every pixel of every step cost more than all the
+    rest of the augmentation together; a window of a bank much larger than one image is, to the
+    network, noise of the same distribution. Make one per epoch (``fit`` does) so a resumed run
+    draws exactly what an uninterrupted one would have.
     """
-    xf = x.float()
-    if not cfg.enabled:
-        return xf
-    lead = x.shape[:-3]
 
-    def u(*shape: int, r: float) -> torch.Tensor:
-        return (torch.rand(*lead, *shape, generator=gen) * 2 - 1) * r
+    def __init__(
+        self,
+        cfg: AugmentConfig,
+        background: tuple[int, int, int],
+        gen: torch.Generator,
+        bank_size: int = NOISE_BANK,
+    ) -> None:
+        self.cfg, self.gen, self.bank_size = cfg, gen, bank_size
+        self.background = tuple(int(v) for v in background)
+        self._bank: torch.Tensor | None = None
 
-    bg = torch.tensor(background, dtype=torch.uint8)
-    keep = (x == bg).all(dim=-1, keepdim=True)
-    mean = xf.mean(dim=(-3, -2, -1), keepdim=True)
-    y = (xf - mean) * (1 + u(1, 1, 1, r=cfg.contrast)) + mean
-    y = y * (1 + u(1, 1, 1, r=cfg.brightness)) * (1 + u(1, 1, 3, r=cfg.channel))
-    y = y + u(1, 1, 1, r=cfg.offset)
-    if cfg.noise > 0:
-        sigma = torch.rand(*lead, 1, 1, 1, generator=gen) * cfg.noise
-        y = y + torch.randn(y.shape, generator=gen) * sigma
-    y = y.clamp_(0, 255)
-    return torch.where(keep, xf, y)
+    def _u(self, lead: torch.Size, *shape: int, r: float, device: torch.device) -> torch.Tensor:
+        return (torch.rand(*lead, *shape, generator=self.gen, device=device) * 2 - 1) * r
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        xf = x.float()
+        cfg = self.cfg
+        if not cfg.enabled:
+            return xf
+        lead, (h, w, c) = x.shape[:-3], x.shape[-3:]
+        dev = x.device
+        if self.background == (0, 0, 0):  # the default: one reduction instead of eq + all
+            keep = x.amax(dim=-1, keepdim=True) == 0
+        else:
+            keep = (x == torch.tensor(self.background, dtype=x.dtype, device=dev)).all(-1, True)
+        mean = xf.mean(dim=(-3, -2, -1), keepdim=True)
+        contrast = 1 + self._u(lead, 1, 1, 1, r=cfg.contrast, device=dev)
+        gain = (1 + self._u(lead, 1, 1, 1, r=cfg.brightness, device=dev)) * (
+            1 + self._u(lead, 1, 1, c, r=cfg.channel, device=dev)
+        )
+        offset = self._u(lead, 1, 1, 1, r=cfg.offset, device=dev)
+        # ((x - m) * contrast + m) * gain + offset as one multiply-add. The per-channel factors
+        # are repeated along a row so that every operand is contiguous over w * c values (a
+        # broadcast over the 3 channels alone runs an unvectorised inner loop of length 3).
+        scale = (contrast * gain).expand(*lead, 1, w, c).reshape(*lead, 1, w * c)
+        shift = (mean * (1 - contrast) * gain + offset).expand(*lead, 1, w, c)
+        y = torch.addcmul(shift.reshape(*lead, 1, w * c), xf.view(*lead, h, w * c), scale)
+        if cfg.noise > 0:
+            sigma = torch.rand(*lead, 1, generator=self.gen, device=dev) * cfg.noise
+            self._add_noise(y.view(-1, h * w * c), sigma.view(-1).tolist())
+        y = y.clamp_(0, 255).view(x.shape)
+        if len(set(self.background)) == 1:
+            return y.masked_fill_(keep, float(self.background[0]))
+        return torch.where(keep, xf, y)
+
+    def _add_noise(self, rows: torch.Tensor, sigma: list[float]) -> None:
+        n = rows.shape[1]
+        if self._bank is None or self._bank.shape[0] < n or self._bank.device != rows.device:
+            size = max(self.bank_size, n)
+            self._bank = torch.randn(size, generator=self.gen, device=rows.device)
+        hi = self._bank.shape[0] - n + 1
+        starts = torch.randint(0, hi, (len(sigma),), generator=self.gen, device=rows.device)
+        for row, s, a in zip(rows, sigma, starts.tolist(), strict=True):
+            row.add_(self._bank[a : a + n], alpha=s)

@@ -21,6 +21,7 @@ never stopped. The run directory holds::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -38,7 +39,15 @@ from tqdm import tqdm
 from deploy.preprocess import PreprocessConfig
 from train.checkpoint import atomic_write_text, load_checkpoint, read_meta, save_checkpoint
 from train.curves import plot_curves
-from train.dataset import AugmentConfig, DemoData, Split, augment, load_demos, split_episodes
+from train.dataset import AugmentConfig, Augmenter, DemoData, Split, load_demos, split_episodes
+from train.device import (
+    DEVICES,
+    PRECISIONS,
+    StepPrecision,
+    keep_freed_memory,
+    resolve_device,
+    resolve_precision,
+)
 from train.labels import LAMBDA_MM, NU_MM
 from train.metrics import evaluate
 from train.model import SUBTASKS, Ensemble, ModelConfig
@@ -57,6 +66,7 @@ _RUNTIME_FIELDS = {
     "data",
     "out",
     "threads",
+    "device",
     "progress",
     "resume",
     "stop_after",
@@ -92,7 +102,11 @@ class FitConfig:
     only_accepted: bool = True  # skip episodes the operator rejected
     skip_bad_episodes: bool = False  # leave out episodes the store's reader refuses, else stop
     max_steps_per_epoch: int | None = None  # cap on steps per epoch (tests, smoke runs)
-    threads: int = 2  # torch intra-op threads
+    threads: int = 2  # torch intra-op threads (CPU)
+    device: str = "auto"  # "auto" (CUDA if torch sees a GPU), "cpu" or "cuda"
+    # "auto": fp32 on the CPU, mixed precision on CUDA (bf16, or fp16 with a gradient scaler);
+    # weights, optimizer state and checkpoints are fp32 whatever runs the step.
+    precision: str = "auto"
     progress: bool = True  # tqdm progress bars
     resume: bool = True  # continue an existing run in ``out`` (same config) instead of failing
     stop_after: int | None = None  # end this call after this many epochs (resume later)
@@ -109,6 +123,10 @@ class FitConfig:
             raise ValueError("need lr > 0, 0 < lr_final <= 1, mu >= 0")
         if not 0 < self.omega <= 1 or self.kappa < 1:
             raise ValueError("need 0 < omega <= 1 and kappa >= 1")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
     @property
     def members(self) -> int:
@@ -157,7 +175,9 @@ def _optim_state(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], d
     tensors = {}
     for pid, st in sd["state"].items():
         for key, v in st.items():
-            tensors[f"optim.{pid}.{key}"] = v if torch.is_tensor(v) else torch.tensor(v)
+            tensors[f"optim.{pid}.{key}"] = (
+                v.detach().cpu() if torch.is_tensor(v) else torch.tensor(v)
+            )
     return tensors, {"param_groups": sd["param_groups"]}
 
 
@@ -188,19 +208,20 @@ def _epoch_batches(
     return out.reshape(len(frames), steps, batch).transpose(1, 0, 2)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict(
     model: Ensemble, crops: np.ndarray, subtask: np.ndarray, batch: int = 128
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Inference path over many crops: action (K, N, 2) and p_term (K, N) as numpy."""
+    """Inference path (fp32, on the model's device) over many crops: action (K, N, 2) and
+    p_term (K, N) as numpy."""
     model.eval()
+    dev = model.mean.device
     acts, probs = [], []
     for i in range(0, len(crops), batch):
-        a, p = model(
-            torch.from_numpy(crops[i : i + batch]), torch.from_numpy(subtask[i : i + batch])
-        )
-        acts.append(a.numpy())
-        probs.append(p.numpy())
+        image = torch.from_numpy(crops[i : i + batch]).to(dev)
+        a, p = model(image, torch.from_numpy(subtask[i : i + batch]).to(dev))
+        acts.append(a.cpu().numpy())
+        probs.append(p.cpu().numpy())
     if not acts:
         k = model.cfg.members
         return np.zeros((k, 0, 2), np.float32), np.zeros((k, 0), np.float32)
@@ -257,10 +278,82 @@ def _write_outputs(
         log.exception("could not draw the training curves")
 
 
+class _TrainTensors:
+    """The training set as tensors on the training device (uint8 crops: 67.5 kB each)."""
+
+    def __init__(self, data: DemoData, device: torch.device) -> None:
+        self.crops = torch.from_numpy(data.crops).to(device)
+        self.action = torch.from_numpy(data.action).to(device)
+        self.term = torch.from_numpy(data.term).to(device)
+        self.subtask = torch.from_numpy(data.subtask).to(device)
+        self.device = device
+
+
+@dataclass
+class _Learner:
+    """What a training step updates and how it computes."""
+
+    model: Ensemble
+    opt: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler  # a pass-through unless the precision is fp16
+    prec: StepPrecision
+    data: _TrainTensors
+
+    def step(self, aug: Augmenter, idx_np: np.ndarray, mu: float) -> torch.Tensor:
+        """One optimizer step on (K, B) frame indices; returns (3, K) loss, MSE, BCE."""
+        t, prec = self.data, self.prec
+        idx = torch.from_numpy(idx_np).to(t.device)
+        x = aug(t.crops[idx])
+        with torch.autocast(
+            t.device.type, dtype=prec.autocast_dtype, enabled=prec.autocast_dtype is not None
+        ):
+            a, logit = self.model.forward_members(x, t.subtask[idx])
+        a, logit = a.float(), logit.float()
+        mse = (a - t.action[idx]).pow(2).sum(-1).mean(1)
+        bce = F.binary_cross_entropy_with_logits(logit, t.term[idx], reduction="none").mean(1)
+        loss = mse + mu * bce
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(loss.sum()).backward()
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        return torch.stack([loss, mse, bce]).detach().double()
+
+
+def _train_epoch(
+    cfg: FitConfig,
+    learner: _Learner,
+    aug: Augmenter,
+    batches: np.ndarray,
+    epoch: int,
+    steps_per_epoch: int,
+) -> tuple[torch.Tensor, float]:
+    """One epoch of steps; returns the (3, K) sums of loss, MSE, BCE and the last lr."""
+    learner.model.train()
+    total_steps = cfg.epochs * steps_per_epoch
+    sums = torch.zeros((3, cfg.members), dtype=torch.float64, device=learner.data.device)
+    lr = cfg.lr
+    bar = tqdm(
+        batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step", disable=not cfg.progress
+    )
+    for step, idx_np in enumerate(bar):
+        frac = (epoch * steps_per_epoch + step) / max(1, total_steps)
+        lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * frac)))
+        for g in learner.opt.param_groups:
+            g["lr"] = lr
+        losses = learner.step(aug, idx_np, cfg.mu)
+        sums += losses
+        if cfg.progress and step % 10 == 0:  # reading a loss waits for the device
+            bar.set_postfix(loss=f"{float(losses[0].mean()):.3f}", lr=f"{lr:.1e}")
+    return sums, lr
+
+
 def fit(cfg: FitConfig) -> FitResult:
     """Train (or resume) the ensemble described by ``cfg``; see the module docstring."""
     t_start = time.perf_counter()
     run = Path(cfg.out)
+    device = resolve_device(cfg.device)
+    prec = resolve_precision(cfg.precision, device)
+    log.info("training on %s (%s)", device, prec.name)
     run.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     ckpt_path = run / CHECKPOINT
@@ -268,7 +361,9 @@ def fit(cfg: FitConfig) -> FitResult:
     if prior is not None:
         if not cfg.resume:
             raise FileExistsError(f"{run} already holds a run; use another --out or resume")
-        mine, theirs = _result_fields(cfg.to_dict()), _result_fields(prior["config"])
+        # Through from_dict: fields added since that run began compare at their defaults.
+        theirs = _result_fields(FitConfig.from_dict(prior["config"]).to_dict())
+        mine = _result_fields(cfg.to_dict())
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         if diff:
             raise ValueError(f"{run} holds a run with a different config (fields {diff})")
@@ -306,27 +401,36 @@ def fit(cfg: FitConfig) -> FitResult:
     torch.manual_seed(cfg.seed)
     model = Ensemble(cfg.model)
     _fit_normalisation(model, data, pool, cfg.seed)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     history: list[dict[str, Any]] = []
     start_epoch = 0
+    prior_tensors: dict[str, torch.Tensor] = {}
+    prior_meta: dict[str, Any] = {}
     if prior is not None:
-        tensors, meta = load_checkpoint(ckpt_path)
-        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        _load_optim_state(opt, tensors, meta["optim"])
-        history, start_epoch = meta["history"], int(meta["epoch"])
+        prior_tensors, prior_meta = load_checkpoint(ckpt_path)
+        model.load_state_dict(
+            {k[6:]: v for k, v in prior_tensors.items() if k.startswith("model.")}
+        )
+        history, start_epoch = prior_meta["history"], int(prior_meta["epoch"])
         log.info("resuming %s after epoch %d of %d", run, start_epoch, cfg.epochs)
     else:
         atomic_write_text(run / "config.json", json.dumps(cfg.to_dict(), indent=1))
         atomic_write_text(run / "split.json", json.dumps(store_ids, indent=1))
         _write_val_sample(run / VAL_SAMPLE, data, val_frames, cfg.seed)
+    model.to(device)
+    # fused: one kernel over all parameters instead of a dozen passes per step (same update).
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
+    )
+    scaler = torch.amp.GradScaler(device.type, enabled=prec.grad_scaler)
+    if prior is not None:
+        _load_optim_state(opt, prior_tensors, prior_meta["optim"])
+        if prec.grad_scaler and "grad_scaler" in prior_meta:
+            scaler.load_state_dict(prior_meta["grad_scaler"])
 
     steps_per_epoch = _epoch_batches(
         data, split, cfg.batch_size, np.random.default_rng(0), cfg.max_steps_per_epoch
     ).shape[0]
-    total_steps = cfg.epochs * steps_per_epoch
-    crops = torch.from_numpy(data.crops)
-    action_t, term_t = torch.from_numpy(data.action), torch.from_numpy(data.term)
-    subtask_t = torch.from_numpy(data.subtask)
+    learner = _Learner(model, opt, scaler, prec, _TrainTensors(data, device))
     train_s = 0.0
     end_epoch = cfg.epochs
     if cfg.stop_after is not None:
@@ -334,49 +438,35 @@ def fit(cfg: FitConfig) -> FitResult:
     for epoch in range(start_epoch, end_epoch):
         t0, c0 = time.perf_counter(), time.process_time()
         rng = np.random.default_rng([cfg.seed, epoch])
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+        gen = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + epoch)
         torch.manual_seed(cfg.seed * 1_000_033 + epoch)  # dropout
         batches = _epoch_batches(data, split, cfg.batch_size, rng, cfg.max_steps_per_epoch)
-        model.train()
-        sums = np.zeros((3, cfg.members))
-        bar = tqdm(
-            batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step", disable=not cfg.progress
-        )
-        for step, idx_np in enumerate(bar):
-            frac = (epoch * steps_per_epoch + step) / max(1, total_steps)
-            lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * frac)))
-            for g in opt.param_groups:
-                g["lr"] = lr
-            idx = torch.from_numpy(idx_np)
-            x = augment(crops[idx], cfg.augment, cfg.preprocess.background, gen)
-            a, logit = model.forward_members(x, subtask_t[idx])
-            mse = (a - action_t[idx]).pow(2).sum(-1).mean(1)
-            bce = F.binary_cross_entropy_with_logits(logit, term_t[idx], reduction="none").mean(1)
-            loss = mse + cfg.mu * bce
-            opt.zero_grad(set_to_none=True)
-            loss.sum().backward()
-            opt.step()
-            sums += np.stack([loss.detach().numpy(), mse.detach().numpy(), bce.detach().numpy()])
-            bar.set_postfix(loss=f"{float(loss.detach().mean()):.3f}", lr=f"{lr:.1e}")
+        aug = Augmenter(cfg.augment, cfg.preprocess.background, gen)
+        cpu_memory = keep_freed_memory() if device.type == "cpu" else contextlib.nullcontext()
+        with cpu_memory:
+            sums, lr = _train_epoch(cfg, learner, aug, batches, epoch, steps_per_epoch)
+            val = _validate(model, data, val_frames, cfg)
         n = len(batches)
-        val = _validate(model, data, val_frames, cfg)
         dt = time.perf_counter() - t0
         train_s += dt
+        mean_losses = (sums / n).cpu().numpy()
         history.append(
             {
                 "epoch": epoch + 1,
                 "steps": n,
                 "lr": lr,
-                "train_loss": (sums[0] / n).tolist(),
-                "train_mse": (sums[1] / n).tolist(),
-                "train_bce": (sums[2] / n).tolist(),
+                "train_loss": mean_losses[0].tolist(),
+                "train_mse": mean_losses[1].tolist(),
+                "train_bce": mean_losses[2].tolist(),
                 "val": val,
                 "time_s": dt,
                 "cpu_s": time.process_time() - c0,  # all threads; wall time suffers from load
                 "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+                "device": device.type,
+                "precision": prec.name,
             }
         )
-        tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+        tensors = {f"model.{k}": v.detach().cpu() for k, v in model.state_dict().items()}
         opt_tensors, opt_meta = _optim_state(opt)
         meta = {
             "format": RUN_FORMAT,
@@ -389,6 +479,8 @@ def fit(cfg: FitConfig) -> FitResult:
             "data_fingerprint": data.fingerprint,
             "split": store_ids,
         }
+        if prec.grad_scaler:
+            meta["grad_scaler"] = scaler.state_dict()
         save_checkpoint(ckpt_path, {**tensors, **opt_tensors}, meta)
         _write_outputs(run, history, {"complete": epoch + 1 == cfg.epochs}, plot=False)
         log.info("%s", _summary(history))

@@ -8,8 +8,10 @@ All k members run as *one* network: member ``i`` owns output channels ``[i*C, (i
 every convolution, and the convolutions after the first are grouped (``groups=k``) so members
 never see each other's features. The first convolution is applied
 
-* with ``groups=k`` to a (B, k*3, H, W) stack of k different images during training (each
-  member trains on its own batch drawn from its own trajectories), and
+* during training, to each member's own batch (drawn from its own trajectories) with that
+  member's slice of the weights; the k outputs are joined along channels, which is what a
+  ``groups=k`` convolution of the k images stacked along channels computes, without copying
+  the images into that stack, and
 * with ``groups=1`` to a single (N, 3, H, W) image at inference, which is the same weight
   tensor applied to the same image for all members at the cost of one convolution.
 
@@ -123,24 +125,27 @@ class Ensemble(nn.Module):
         self.std.copy_(std.reshape(3).float().clamp_min(1.0))
 
     def _normalise(self, x: torch.Tensor) -> torch.Tensor:
-        """uint8 or float (B, H, W, C) -> normalised float (B, C, H, W), channels-last in memory.
-
-        ``C`` is 3, or 3k for k member images stacked along channels (member-major).
-        """
-        reps = x.shape[-1] // 3
-        mean, std = self.mean.repeat(reps), self.std.repeat(reps)
-        x = (x.float() - mean) / std
+        """uint8 or float (B, H, W, 3) -> normalised float (B, 3, H, W), channels-last in memory."""
+        x = (x.float() - self.mean) / self.std
         return x.permute(0, 3, 1, 2)  # a view: channels-last layout, which mkldnn prefers
 
-    def _trunk(self, x: torch.Tensor, first_groups: int) -> torch.Tensor:
-        """(B, Cin, H, W) -> (K, B, F) features."""
-        k, cfg = self.cfg.members, self.cfg
-        pad = cfg.kernel // 2
-        for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b, strict=True)):
-            stride = cfg.first_stride if i == 0 else 1
-            groups = first_groups if i == 0 else k
-            x = F.conv2d(x, w, b, stride=stride, padding=pad, groups=groups)
-            x = F.relu(F.max_pool2d(x, 2))  # = pool(relu(x)), on 4x fewer values
+    def _trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W), one image for all members -> (K, N, F) features."""
+        return self._trunk_rest(self._layer(x, 0, self.conv_w[0], self.conv_b[0], 1))
+
+    def _layer(
+        self, x: torch.Tensor, i: int, w: torch.Tensor, b: torch.Tensor, groups: int
+    ) -> torch.Tensor:
+        """Convolution ``i`` (weights ``w``, ``b``), then 2x2 max-pool and ReLU."""
+        stride = self.cfg.first_stride if i == 0 else 1
+        x = F.conv2d(x, w, b, stride=stride, padding=self.cfg.kernel // 2, groups=groups)
+        return F.relu(F.max_pool2d(x, 2))  # = pool(relu(x)), on 4x fewer values
+
+    def _trunk_rest(self, x: torch.Tensor) -> torch.Tensor:
+        """Output of the first layer (B, K*C0, h, w) -> (K, B, F) features."""
+        k = self.cfg.members
+        for i in range(1, len(self.conv_w)):
+            x = self._layer(x, i, self.conv_w[i], self.conv_b[i], k)
         x = x.reshape(x.shape[0], k, -1)
         return x.transpose(0, 1)
 
@@ -160,6 +165,11 @@ class Ensemble(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Training path: member ``i`` sees its own images.
 
+        The members' batches stay stacked along the batch axis (no copy into one channel
+        stack): each member's first convolution runs on its own slice with its own slice of the
+        weights, and the outputs are joined along channels for the grouped layers after it.
+        The result equals the grouped formulation on the same weights (tests/train/test_fit.py).
+
         Args:
             x: uint8 or float (0..255) (K, B, S, S, 3) crops, one batch per member.
             subtask: int64 (K, B).
@@ -168,8 +178,19 @@ class Ensemble(nn.Module):
             action (K, B, 2) mm and termination logit (K, B).
         """
         k, b, h, w, c = x.shape
-        z = x.permute(1, 2, 3, 0, 4).reshape(b, h, w, k * c)  # member images along channels
-        return self._heads(self._trunk(self._normalise(z), first_groups=k), subtask)
+        # (x - mean) / std as one multiply-add over rows of w * c values (see Augmenter).
+        inv = self.std.reciprocal().repeat(w)
+        z = torch.addcmul(-self.mean.repeat(w) * inv, x.reshape(k * b, h, w * c), inv)
+        z = z.view(k * b, h, w, c).permute(0, 3, 1, 2)  # channels-last, as mkldnn prefers
+        c0 = self.cfg.channels[0]
+        w0, b0 = self.conv_w[0], self.conv_b[0]
+        first = [
+            self._layer(z[i * b : (i + 1) * b], 0, w0[i * c0 : (i + 1) * c0],
+                        b0[i * c0 : (i + 1) * c0], 1)
+            for i in range(k)
+        ]  # fmt: skip
+        f = self._trunk_rest(torch.cat(first, dim=1) if k > 1 else first[0])
+        return self._heads(f, subtask)
 
     def forward(
         self, image: torch.Tensor, subtask: torch.Tensor
@@ -183,6 +204,6 @@ class Ensemble(nn.Module):
         Returns:
             action float32 (K, N, 2) mm and p_term float32 (K, N) in [0, 1].
         """
-        f = self._trunk(self._normalise(image), first_groups=1)
+        f = self._trunk(self._normalise(image))
         action, logit = self._heads(f, subtask.reshape(1, -1))
         return action, torch.sigmoid(logit)

@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from safetensors.torch import load_file
 
 from collect.store import DemoReader
 from deploy.preprocess import PreprocessConfig, preprocess
 from train.cli import main
-from train.dataset import AugmentConfig, DemoData, augment, load_demos, split_episodes
+from train.dataset import AugmentConfig, Augmenter, DemoData, load_demos, split_episodes
 from train.fit import CHECKPOINT, FitConfig, fit, load_run
 from train.labels import extract
 from train.model import Ensemble, ModelConfig
@@ -97,16 +98,50 @@ def test_split_handles_tiny_sets() -> None:
     assert all(len(m) == 2 for m in split.members)
 
 
+def test_augmentation_is_one_multiply_add_of_the_drawn_factors() -> None:
+    """Without noise the output is ((x - mean) * contrast + mean) * gain + offset, clamped, with
+    the factors drawn in this order from the generator."""
+    cfg = AugmentConfig(noise=0.0)
+    x = torch.randint(1, 255, (2, 3, 8, 8, 3), dtype=torch.uint8)
+    y = Augmenter(cfg, (0, 0, 0), torch.Generator().manual_seed(4))(x)
+    g = torch.Generator().manual_seed(4)
+
+    def u(*shape: int, r: float) -> torch.Tensor:
+        return (torch.rand(2, 3, *shape, generator=g) * 2 - 1) * r
+
+    xf = x.float()
+    mean = xf.mean(dim=(-3, -2, -1), keepdim=True)
+    want = (xf - mean) * (1 + u(1, 1, 1, r=cfg.contrast)) + mean
+    want = want * (1 + u(1, 1, 1, r=cfg.brightness)) * (1 + u(1, 1, 3, r=cfg.channel))
+    want = (want + u(1, 1, 1, r=cfg.offset)).clamp(0, 255)
+    assert torch.allclose(y, want, atol=1e-3)
+
+
+@pytest.mark.parametrize("background", [(0, 0, 0), (7, 7, 7), (0, 5, 9)])
+def test_augmentation_noise_is_seeded_and_spares_any_background(background) -> None:
+    x = torch.randint(0, 255, (4, 16, 16, 3), dtype=torch.uint8)
+    x[:, :5] = torch.tensor(background, dtype=torch.uint8)
+    x[:, 5, :, 0] = background[0]  # one channel at the background value: not background
+    ys = [Augmenter(AugmentConfig(), background, torch.Generator().manual_seed(1))(x)
+          for _ in range(2)]  # fmt: skip
+    assert torch.equal(ys[0], ys[1])
+    assert torch.equal(ys[0][:, :5], x[:, :5].float())
+    assert not torch.equal(ys[0][:, 5:], x[:, 5:].float())
+    # Each image draws its own window of the noise bank.
+    noise = ys[0] - Augmenter(AugmentConfig(noise=0.0), background, torch.Generator())(x)
+    assert not torch.allclose(noise[0, 6:], noise[1, 6:], atol=0.5)
+
+
 def test_augmentation_is_photometric_and_keeps_background() -> None:
     g = torch.Generator().manual_seed(0)
     x = torch.randint(1, 255, (2, 3, 8, 8, 3), dtype=torch.uint8)
     x[:, :, :2] = 0  # background rows
-    y = augment(x, AugmentConfig(), (0, 0, 0), g)
+    y = Augmenter(AugmentConfig(), (0, 0, 0), g)(x)
     assert y.shape == x.shape and y.dtype == torch.float32
     assert float(y.min()) >= 0 and float(y.max()) <= 255
     assert torch.equal(y[:, :, :2], x[:, :, :2].float())
     assert not torch.equal(y[:, :, 2:], x[:, :, 2:].float())
-    off = augment(x, AugmentConfig(enabled=False), (0, 0, 0), g)
+    off = Augmenter(AugmentConfig(enabled=False), (0, 0, 0), g)(x)
     assert torch.equal(off, x.float())
 
 
@@ -138,6 +173,39 @@ def test_batched_members_are_independent_networks() -> None:
     act[0].sum().backward()
     grad = model.w1.grad
     assert grad is not None and grad[:, 1:].abs().max() == 0 and grad[0, 0].abs().max() > 0
+
+
+def _grouped_members(
+    model: Ensemble, x: torch.Tensor, subtask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The training path as it was first written: the k images stacked along channels and one
+    ``groups=k`` first convolution (what forward_members must equal)."""
+    k, b, h, w, c = x.shape
+    z = x.permute(1, 2, 3, 0, 4).reshape(b, h, w, k * c).float()
+    z = ((z - model.mean.repeat(k)) / model.std.repeat(k)).permute(0, 3, 1, 2)
+    cfg = model.cfg
+    z = F.conv2d(z, model.conv_w[0], model.conv_b[0], stride=cfg.first_stride,
+                 padding=cfg.kernel // 2, groups=k)  # fmt: skip
+    return model._heads(model._trunk_rest(F.relu(F.max_pool2d(z, 2))), subtask)
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_members_along_the_batch_equal_the_grouped_formulation(members: int) -> None:
+    torch.manual_seed(2)
+    model = Ensemble(replace(TINY_MODEL, members=members, dropout=0.0))
+    model.set_normalisation(torch.tensor([90.0, 60.0, 40.0]), torch.tensor([50.0, 40.0, 30.0]))
+    x = torch.rand(members, 5, 32, 32, 3) * 255
+    sub = torch.randint(0, 2, (members, 5))
+    got = model.forward_members(x, sub)
+    (got[0].sum() + got[1].sum()).backward()
+    grads = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    want = _grouped_members(model, x, sub)
+    (want[0].sum() + want[1].sum()).backward()
+    for g, w in zip(got, want, strict=True):
+        assert torch.allclose(g, w, atol=1e-5)
+    for g, p in zip(grads, model.parameters(), strict=True):
+        assert torch.allclose(g, p.grad, rtol=1e-4, atol=1e-5)
 
 
 def test_subtask_selects_the_head() -> None:
