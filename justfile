@@ -81,6 +81,10 @@ bench-registration *args:
 register *args:
     {{bin}}/ivs-deploy register --out out/registration.toml {{args}}
 
+# Training-step speed: the current step against the reference, crops/s, GFLOP/s, GEMM peak.
+bench-train *args:
+    {{py}} scripts/bench_train.py {{args}}
+
 # Preprocessing + inference latency for k = 1, 2, 4, 8.
 bench-infer *args:
     {{py}} scripts/bench_infer.py {{args}}

@@ -9,8 +9,9 @@
 * ``keep_freed_memory()``: while training on the CPU, glibc's malloc returns every large block
   (above 32 MiB it always uses ``mmap``) to the kernel when torch frees it, so each step's
   activations and gradients are fresh pages that the kernel zero-fills on first touch. That page
-  faulting cost more than a third of a step (docs/TRAINING.md); the context manager keeps freed
-  memory in the heap for reuse and restores glibc's defaults on exit. A no-op off glibc.
+  faulting cost a third to a half of a step (docs/TRAINING.md); the context manager keeps freed
+  memory in the heap for reuse, and on exit returns it and sets glibc's thresholds back to
+  where its own adjustment settles. A no-op off glibc.
 """
 
 from __future__ import annotations
@@ -40,9 +41,11 @@ __all__ = [
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
-# glibc mallopt parameters (malloc.h) and their defaults.
-_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
-_DEFAULT_TRIM_THRESHOLD, _DEFAULT_MMAP_MAX = 128 * 1024, 65536
+# glibc mallopt parameters (malloc.h). On exit the thresholds are set to where glibc's own
+# adjustment (off once mallopt has been called) settles in a process that frees large blocks:
+# mmap above 32 MiB, trim above twice that.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
+_MMAP_MAX, _MMAP_THRESHOLD = 65536, 32 << 20
 
 
 class DeviceError(RuntimeError):
@@ -116,6 +119,7 @@ def keep_freed_memory() -> Iterator[None]:
     try:
         yield
     finally:
-        libc.mallopt(_M_MMAP_MAX, _DEFAULT_MMAP_MAX)
-        libc.mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
+        libc.mallopt(_M_MMAP_MAX, _MMAP_MAX)
+        libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+        libc.mallopt(_M_TRIM_THRESHOLD, 2 * _MMAP_THRESHOLD)
         libc.malloc_trim(0)

@@ -54,7 +54,7 @@ from train.model import SUBTASKS, Ensemble, ModelConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FitConfig", "FitResult", "fit", "predict"]
+__all__ = ["FitConfig", "FitResult", "Learner", "TrainTensors", "epoch_batches", "fit", "predict"]
 
 CHECKPOINT = "checkpoint.safetensors"
 VAL_SAMPLE = "val_sample.safetensors"
@@ -192,7 +192,7 @@ def _load_optim_state(
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
-def _epoch_batches(
+def epoch_batches(
     data: DemoData, split: Split, batch: int, rng: np.random.Generator, cap: int | None
 ) -> np.ndarray:
     """(steps, K, B) frame indices: every member walks a fresh permutation of its frames."""
@@ -278,7 +278,7 @@ def _write_outputs(
         log.exception("could not draw the training curves")
 
 
-class _TrainTensors:
+class TrainTensors:
     """The training set as tensors on the training device (uint8 crops: 67.5 kB each)."""
 
     def __init__(self, data: DemoData, device: torch.device) -> None:
@@ -290,14 +290,14 @@ class _TrainTensors:
 
 
 @dataclass
-class _Learner:
+class Learner:
     """What a training step updates and how it computes."""
 
     model: Ensemble
     opt: torch.optim.Optimizer
     scaler: torch.amp.GradScaler  # a pass-through unless the precision is fp16
     prec: StepPrecision
-    data: _TrainTensors
+    data: TrainTensors
 
     def step(self, aug: Augmenter, idx_np: np.ndarray, mu: float) -> torch.Tensor:
         """One optimizer step on (K, B) frame indices; returns (3, K) loss, MSE, BCE."""
@@ -321,7 +321,7 @@ class _Learner:
 
 def _train_epoch(
     cfg: FitConfig,
-    learner: _Learner,
+    learner: Learner,
     aug: Augmenter,
     batches: np.ndarray,
     epoch: int,
@@ -427,10 +427,10 @@ def fit(cfg: FitConfig) -> FitResult:
         if prec.grad_scaler and "grad_scaler" in prior_meta:
             scaler.load_state_dict(prior_meta["grad_scaler"])
 
-    steps_per_epoch = _epoch_batches(
+    steps_per_epoch = epoch_batches(
         data, split, cfg.batch_size, np.random.default_rng(0), cfg.max_steps_per_epoch
     ).shape[0]
-    learner = _Learner(model, opt, scaler, prec, _TrainTensors(data, device))
+    learner = Learner(model, opt, scaler, prec, TrainTensors(data, device))
     train_s = 0.0
     end_epoch = cfg.epochs
     if cfg.stop_after is not None:
@@ -440,7 +440,7 @@ def fit(cfg: FitConfig) -> FitResult:
         rng = np.random.default_rng([cfg.seed, epoch])
         gen = torch.Generator(device).manual_seed(cfg.seed * 1_000_003 + epoch)
         torch.manual_seed(cfg.seed * 1_000_033 + epoch)  # dropout
-        batches = _epoch_batches(data, split, cfg.batch_size, rng, cfg.max_steps_per_epoch)
+        batches = epoch_batches(data, split, cfg.batch_size, rng, cfg.max_steps_per_epoch)
         aug = Augmenter(cfg.augment, cfg.preprocess.background, gen)
         cpu_memory = keep_freed_memory() if device.type == "cpu" else contextlib.nullcontext()
         with cpu_memory:
