@@ -54,8 +54,9 @@ from train.metrics import evaluate  # noqa: E402
 from train.model import SUBTASKS, Ensemble, ModelConfig  # noqa: E402
 
 log = logging.getLogger("bench_train")
-IMPLS = ("reference", "current")
+IMPLS = ("reference", "current", "bf16")
 FP32 = StepPrecision("fp32", None, False)
+BF16 = StepPrecision("bf16", torch.bfloat16, False)
 
 
 # -- the reference step ------------------------------------------------------------------------
@@ -99,15 +100,30 @@ class GroupedMembers:
         return m._heads(m._trunk_rest(F.relu(F.max_pool2d(z, 2))), subtask)
 
 
+class ReferenceLearner(Learner):
+    """The step as first written: augment on the 0..255 scale, then the network normalises."""
+
+    def step(self, aug: Callable, idx_np: np.ndarray, mu: float) -> torch.Tensor:
+        t = self.data
+        idx = torch.from_numpy(idx_np)
+        a, logit = self.model.forward_members(aug(t.crops[idx]), t.subtask[idx])
+        mse = (a - t.action[idx]).pow(2).sum(-1).mean(1)
+        bce = F.binary_cross_entropy_with_logits(logit, t.term[idx], reduction="none").mean(1)
+        loss = mse + mu * bce
+        self.opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        self.opt.step()
+        return loss.detach()
+
+
 def make_learner(impl: str, model: Ensemble, t: TrainTensors, lr: float, wd: float) -> Learner:
     """A Learner for ``impl`` on ``model``'s weights (the optimizer is the only other state)."""
+    scaler = torch.amp.GradScaler("cpu", enabled=False)
     if impl == "reference":
         opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=wd)
-        net: Any = GroupedMembers(model)
-    else:
-        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=wd, fused=True)
-        net = model
-    return Learner(net, opt, torch.amp.GradScaler("cpu", enabled=False), FP32, t)
+        return ReferenceLearner(GroupedMembers(model), opt, scaler, FP32, t)  # type: ignore[arg-type]
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=wd, fused=True)
+    return Learner(model, opt, scaler, BF16 if impl == "bf16" else FP32, t)
 
 
 def make_augment(impl: str, cfg: AugmentConfig, gen: torch.Generator) -> Callable:
@@ -117,7 +133,7 @@ def make_augment(impl: str, cfg: AugmentConfig, gen: torch.Generator) -> Callabl
 
 
 def memory_mode(impl: str) -> contextlib.AbstractContextManager:
-    return keep_freed_memory() if impl == "current" else contextlib.nullcontext()
+    return contextlib.nullcontext() if impl == "reference" else keep_freed_memory()
 
 
 # -- throughput -----------------------------------------------------------------------------------
@@ -175,7 +191,8 @@ def throughput(
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     models = {impl: Ensemble(cfg) for impl in IMPLS}
-    models["current"].load_state_dict(models["reference"].state_dict())
+    for impl in IMPLS[1:]:
+        models[impl].load_state_dict(models["reference"].state_dict())
     learners = {i: make_learner(i, models[i], t, 1e-3, 1e-4) for i in IMPLS}
     augs = {i: make_augment(i, AugmentConfig(), torch.Generator().manual_seed(seed)) for i in IMPLS}
 
@@ -207,7 +224,8 @@ def throughput(
             "gflops": gflops,
             "fraction_of_peak": gflops / peak,
         }
-    out["speedup"] = out["impls"]["reference"]["s_per_step"] / out["impls"]["current"]["s_per_step"]
+    ref = out["impls"]["reference"]["s_per_step"]
+    out["speedup"] = {i: ref / out["impls"][i]["s_per_step"] for i in IMPLS[1:]}
     return out
 
 
@@ -291,7 +309,8 @@ def main() -> int:
     for impl, r in thr["impls"].items():
         print(f"{impl:<10} {r['s_per_step']:>7.3f} {r['crops_per_s']:>8.0f} {r['gflops']:>8.1f} "
               f"{100 * r['fraction_of_peak']:>7.1f}%")  # fmt: skip
-    print(f"speed-up {thr['speedup']:.2f}x")
+    print("speed-up over the reference: "
+          + ", ".join(f"{i} {v:.2f}x" for i, v in thr["speedup"].items()))
     if a.fit:
         res["fit"] = short_fits(a.fit, a.members, a.fit_epochs, a.fit_max_steps, a.fit_seed,
                                 a.threads)  # fmt: skip

@@ -256,42 +256,69 @@ class Augmenter:
         return (torch.rand(*lead, *shape, generator=self.gen, device=device) * 2 - 1) * r
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        xf = x.float()
+        """uint8 (..., S, S, 3) -> augmented float32 on the 0..255 scale."""
+        return self.normalised(x, torch.zeros(3), torch.ones(3))
+
+    def normalised(self, x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+        """Augment and normalise in one chain: ``(augment(x) - mean) / std`` per channel.
+
+        The normalisation is folded into the multiply-add, the clamp to [0, 255] becomes a clamp
+        to the per-channel images of 0 and 255, and background pixels are set to the
+        normalised background colour, so the training step makes one pass less over the batch
+        than augmenting and then normalising (the network's own normalisation, for uint8
+        input, is the same affine map).
+        """
         cfg = self.cfg
-        if not cfg.enabled:
-            return xf
         lead, (h, w, c) = x.shape[:-3], x.shape[-3:]
         dev = x.device
+        inv = std.to(dev, torch.float32).reshape(c).reciprocal()
+        mu = mean.to(dev, torch.float32).reshape(c)
+        # Per-channel constants repeated along a row, so that every operand is contiguous over
+        # w * c values (a broadcast over the 3 channels alone runs an unvectorised inner loop).
+        row = (1, w * c)
+        lo = (-mu * inv).repeat(w).view(row)
+        hi = ((255 - mu) * inv).repeat(w).view(row)
+        bg = ((torch.tensor(self.background, dtype=torch.float32, device=dev) - mu) * inv)
+        bg = bg.repeat(w).view(row)
+        xr = x.reshape(*lead, h, w * c)
+        if not cfg.enabled:
+            return torch.addcmul(lo, xr, inv.repeat(w).view(row)).view(x.shape)
         if self.background == (0, 0, 0):  # the default: one reduction instead of eq + all
             keep = x.amax(dim=-1, keepdim=True) == 0
         else:
             keep = (x == torch.tensor(self.background, dtype=x.dtype, device=dev)).all(-1, True)
-        mean = xf.mean(dim=(-3, -2, -1), keepdim=True)
+        keep = keep.expand(x.shape).reshape(xr.shape)  # contiguous, as the rows are
+        n = h * w * c
+        mean_x = x.reshape(*lead, n).sum(-1, dtype=torch.float32).div_(n).view(*lead, 1, 1, 1)
         contrast = 1 + self._u(lead, 1, 1, 1, r=cfg.contrast, device=dev)
         gain = (1 + self._u(lead, 1, 1, 1, r=cfg.brightness, device=dev)) * (
             1 + self._u(lead, 1, 1, c, r=cfg.channel, device=dev)
         )
         offset = self._u(lead, 1, 1, 1, r=cfg.offset, device=dev)
-        # ((x - m) * contrast + m) * gain + offset as one multiply-add. The per-channel factors
-        # are repeated along a row so that every operand is contiguous over w * c values (a
-        # broadcast over the 3 channels alone runs an unvectorised inner loop of length 3).
-        scale = (contrast * gain).expand(*lead, 1, w, c).reshape(*lead, 1, w * c)
-        shift = (mean * (1 - contrast) * gain + offset).expand(*lead, 1, w, c)
-        y = torch.addcmul(shift.reshape(*lead, 1, w * c), xf.view(*lead, h, w * c), scale)
+        # ((x - m) * contrast + m) * gain + offset, then (. - mean) / std: one multiply-add.
+        scale = (contrast * gain * inv).expand(*lead, 1, w, c).reshape(*lead, 1, w * c)
+        shift = ((mean_x * (1 - contrast) * gain + offset - mu) * inv).expand(*lead, 1, w, c)
+        y = torch.addcmul(shift.reshape(*lead, 1, w * c), xr, scale)
         if cfg.noise > 0:
             sigma = torch.rand(*lead, 1, generator=self.gen, device=dev) * cfg.noise
-            self._add_noise(y.view(-1, h * w * c), sigma.view(-1).tolist())
-        y = y.clamp_(0, 255).view(x.shape)
-        if len(set(self.background)) == 1:
-            return y.masked_fill_(keep, float(self.background[0]))
-        return torch.where(keep, xf, y)
+            # per-channel noise scale: sigma / std_c, applied as sigma * inv_c on each row
+            self._add_noise(y.view(-1, h, w * c), sigma.view(-1).tolist(), inv.repeat(w))
+        y = torch.clamp_(y, lo, hi)
+        return torch.where(keep, bg, y).view(x.shape)
 
-    def _add_noise(self, rows: torch.Tensor, sigma: list[float]) -> None:
-        n = rows.shape[1]
+    def _add_noise(self, rows: torch.Tensor, sigma: list[float], inv_row: torch.Tensor) -> None:
+        """Add ``sigma`` times a bank window, scaled per channel by ``inv_row``, to each image."""
+        _, h, wc = rows.shape
+        n = h * wc
         if self._bank is None or self._bank.shape[0] < n or self._bank.device != rows.device:
             size = max(self.bank_size, n)
             self._bank = torch.randn(size, generator=self.gen, device=rows.device)
         hi = self._bank.shape[0] - n + 1
         starts = torch.randint(0, hi, (len(sigma),), generator=self.gen, device=rows.device)
-        for row, s, a in zip(rows, sigma, starts.tolist(), strict=True):
-            row.add_(self._bank[a : a + n], alpha=s)
+        unit = bool(torch.all(inv_row == 1))
+        for img, s, a in zip(rows, sigma, starts.tolist(), strict=True):
+            window = self._bank[a : a + n].view(h, wc)
+            if unit:
+                img.add_(window, alpha=s)
+            else:
+                img.addcmul_(window, inv_row, value=s)

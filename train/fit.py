@@ -303,11 +303,11 @@ class Learner:
         """One optimizer step on (K, B) frame indices; returns (3, K) loss, MSE, BCE."""
         t, prec = self.data, self.prec
         idx = torch.from_numpy(idx_np).to(t.device)
-        x = aug(t.crops[idx])
+        x = aug.normalised(t.crops[idx], self.model.mean, self.model.std)
         with torch.autocast(
             t.device.type, dtype=prec.autocast_dtype, enabled=prec.autocast_dtype is not None
         ):
-            a, logit = self.model.forward_members(x, t.subtask[idx])
+            a, logit = self.model.forward_members(x, t.subtask[idx], normalised=True)
         a, logit = a.float(), logit.float()
         mse = (a - t.action[idx]).pow(2).sum(-1).mean(1)
         bce = F.binary_cross_entropy_with_logits(logit, t.term[idx], reduction="none").mean(1)

@@ -161,7 +161,7 @@ class Ensemble(nn.Module):
         return out[..., :2], out[..., 2]
 
     def forward_members(
-        self, x: torch.Tensor, subtask: torch.Tensor
+        self, x: torch.Tensor, subtask: torch.Tensor, normalised: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Training path: member ``i`` sees its own images.
 
@@ -171,7 +171,8 @@ class Ensemble(nn.Module):
         The result equals the grouped formulation on the same weights (tests/train/test_fit.py).
 
         Args:
-            x: uint8 or float (0..255) (K, B, S, S, 3) crops, one batch per member.
+            x: uint8 or float (0..255) (K, B, S, S, 3) crops, one batch per member; with
+                ``normalised``, already ``(x - mean) / std`` (``Augmenter.normalised``).
             subtask: int64 (K, B).
 
         Returns:
@@ -179,8 +180,11 @@ class Ensemble(nn.Module):
         """
         k, b, h, w, c = x.shape
         # (x - mean) / std as one multiply-add over rows of w * c values (see Augmenter).
-        inv = self.std.reciprocal().repeat(w)
-        z = torch.addcmul(-self.mean.repeat(w) * inv, x.reshape(k * b, h, w * c), inv)
+        if normalised:
+            z = x.reshape(k * b, h, w, c)
+        else:
+            inv = self.std.reciprocal().repeat(w)
+            z = torch.addcmul(-self.mean.repeat(w) * inv, x.reshape(k * b, h, w * c), inv)
         z = z.view(k * b, h, w, c).permute(0, 3, 1, 2)  # channels-last, as mkldnn prefers
         c0 = self.cfg.channels[0]
         w0, b0 = self.conv_w[0], self.conv_b[0]

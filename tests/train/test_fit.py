@@ -132,6 +132,22 @@ def test_augmentation_noise_is_seeded_and_spares_any_background(background) -> N
     assert not torch.allclose(noise[0, 6:], noise[1, 6:], atol=0.5)
 
 
+@pytest.mark.parametrize("background", [(0, 0, 0), (0, 5, 9)])
+@pytest.mark.parametrize("enabled", [True, False])
+def test_normalised_augmentation_equals_augmenting_then_normalising(background, enabled) -> None:
+    """The training step's fused chain is the augmentation followed by the network's own
+    per-channel normalisation, background pixels included."""
+    x = torch.randint(0, 255, (2, 3, 12, 12, 3), dtype=torch.uint8)
+    x[:, :, :3] = torch.tensor(background, dtype=torch.uint8)
+    mean, std = torch.tensor([90.0, 60.0, 40.0]), torch.tensor([50.0, 40.0, 30.0])
+    cfg = AugmentConfig(enabled=enabled)
+    y = Augmenter(cfg, background, torch.Generator().manual_seed(3))(x)
+    z = Augmenter(cfg, background, torch.Generator().manual_seed(3)).normalised(x, mean, std)
+    assert z.shape == x.shape and z.dtype == torch.float32
+    assert torch.allclose(z, (y - mean) / std, atol=1e-4)
+    assert torch.allclose(z[:, :, :3], (torch.tensor(background).float() - mean) / std)
+
+
 def test_augmentation_is_photometric_and_keeps_background() -> None:
     g = torch.Generator().manual_seed(0)
     x = torch.randint(1, 255, (2, 3, 8, 8, 3), dtype=torch.uint8)
