@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -108,6 +109,14 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         if confirm < 1:
             raise cc.UsageError(f"--confirm-ticks must be >= 1, got {confirm}")
         extra["confirm_ticks"] = confirm
+    for flag, key in (("servo_radius", "radius_mm"), ("time_limit", "time_limit_s")):
+        v = getattr(a, flag, None)
+        if v is not None:
+            if not (math.isfinite(v) and v > 0):
+                raise cc.UsageError(
+                    f"--{flag.replace('_', '-')} must be a positive number, got {v}"
+                )
+            extra[key] = v
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":
@@ -289,6 +298,15 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
         "--confirm-ticks", type=int, default=None, metavar="N",
         help="a termination vote must hold on N frames in a row (default 1, the paper's rule; "
         "docs/WORLD.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--servo-radius", type=float, default=None, metavar="MM",
+        help="the correction never commands farther than this from the approach point "
+        "(default 10)",
+    )  # fmt: skip
+    p.add_argument(
+        "--time-limit", type=float, default=None, metavar="S",
+        help="a correction without a termination vote by then ends as a timeout (default 8)",
     )  # fmt: skip
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
     p.add_argument(

@@ -26,6 +26,12 @@ from sim2d.distribution import load_distribution, write_draws
 from sim2d.profile import load_profile
 
 
+def servo_overrides(args: argparse.Namespace) -> dict:
+    """The servo limits given on the command line (the servo's defaults otherwise)."""
+    pairs = (("radius_mm", args.servo_radius), ("time_limit_s", args.time_limit))
+    return {k: v for k, v in pairs if v is not None}
+
+
 def run(args: argparse.Namespace) -> list[dict]:
     dist = load_distribution(args.distribution)
     paths = write_draws(dist, args.draw_seed, args.n, args.out / "instruments")
@@ -40,6 +46,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                 trials=args.trials,
                 seed=args.seed,
                 model=args.model if policy == "ivs" else None,
+                extra=servo_overrides(args) if policy == "ivs" else {},
             )
             s, _ = evaluate(cfg, progress=False)
             row[policy] = {
@@ -84,6 +91,10 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
         f"(draw seed {args.draw_seed}), {args.trials} trials each from seed {args.seed}",
         "",
         f"Model: `{args.model}`. IVS at or above 97 % on {ok} of {len(rows)} instruments.",
+        "",
+        "Servo: "
+        + (", ".join(f"{k} {v:g}" for k, v in servo_overrides(args).items()) or "its defaults")
+        + ".",
         "",
         signal_line(rows),
         "",
@@ -136,6 +147,8 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=10, help="trials per instrument and policy")
     ap.add_argument("--seed", type=int, default=62000, help="first trial seed")
     ap.add_argument("--out", type=Path, default=Path("out/generalisation"), help="output folder")
+    ap.add_argument("--servo-radius", type=float, default=None, help="servo radius (mm)")
+    ap.add_argument("--time-limit", type=float, default=None, help="correction time limit (s)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -2,10 +2,12 @@
 
 * ``resolve_device("auto" | "cpu" | "cuda")``: ``auto`` is CUDA when torch sees a GPU, else the
   CPU; ``cuda`` without a GPU is an error that says so (and why, for a CPU-only torch build).
-* ``resolve_precision(precision, device)``: ``auto`` is fp32 on the CPU (the validated path) and
-  mixed precision on CUDA: bf16 autocast where the GPU supports it, else fp16 autocast with a
-  gradient scaler. Parameters, optimizer state and checkpoints stay fp32 in every case, so an
-  export (always from the CPU copy of the weights) is the same graph whatever trained it.
+* ``resolve_precision(precision, device)``: ``auto`` is mixed precision where the hardware
+  computes it natively: on CUDA bf16 autocast where the GPU supports it, else fp16 autocast
+  with a gradient scaler; on a CPU with AMX tiles (Intel Sapphire Rapids and later) bf16
+  autocast, whose held-out metrics equal fp32's (docs/TRAINING.md); on any other CPU fp32.
+  Parameters, optimizer state and checkpoints stay fp32 in every case, so an export (always
+  from the CPU copy of the weights) is the same graph whatever trained it.
 * ``keep_freed_memory()``: while training on the CPU, glibc's malloc returns every large block
   (above 32 MiB it always uses ``mmap``) to the kernel when torch frees it, so each step's
   activations and gradients are fresh pages that the kernel zero-fills on first touch. That page
@@ -33,6 +35,7 @@ __all__ = [
     "PRECISIONS",
     "DeviceError",
     "StepPrecision",
+    "cpu_has_amx",
     "keep_freed_memory",
     "resolve_device",
     "resolve_precision",
@@ -83,10 +86,10 @@ def resolve_precision(name: str, device: torch.device) -> StepPrecision:
     if name not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {name!r}")
     if name == "auto":
-        if device.type != "cuda":
-            name = "fp32"
-        else:
+        if device.type == "cuda":
             name = "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+        else:
+            name = "bf16" if cpu_has_amx() else "fp32"
     if name == "fp32":
         return StepPrecision("fp32", None, False)
     if name == "fp16" and device.type != "cuda":
@@ -94,6 +97,18 @@ def resolve_precision(name: str, device: torch.device) -> StepPrecision:
     if name == "bf16":
         return StepPrecision("bf16", torch.bfloat16, False)
     return StepPrecision("fp16", torch.float16, True)
+
+
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX tiles (bf16 matrix units that oneDNN's convolutions use).
+
+    Without them bf16 convolutions are emulated and slower than fp32, so ``auto`` keeps fp32.
+    """
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    try:
+        return bool(probe()) if probe is not None else False
+    except RuntimeError:
+        return False
 
 
 def _glibc() -> ctypes.CDLL | None:

@@ -70,8 +70,13 @@ def test_fit_cli_refuses_cuda_without_a_gpu(store: Path, tmp_path: Path, monkeyp
     assert not (tmp_path / "run").exists()  # refused before any work
 
 
-def test_precision_fp32_on_cpu_mixed_on_cuda(monkeypatch) -> None:
+def test_precision_auto_is_bf16_only_on_cpus_with_amx_and_mixed_on_cuda(monkeypatch) -> None:
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert resolve_precision("auto", cpu) == StepPrecision("fp32", None, False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert resolve_precision("auto", cpu) == StepPrecision("bf16", torch.bfloat16, False)
+    monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported")  # an older or newer torch
     assert resolve_precision("auto", cpu) == StepPrecision("fp32", None, False)
     assert resolve_precision("bf16", cpu).autocast_dtype == torch.bfloat16
     with pytest.raises(DeviceError, match="fp16 needs CUDA"):
@@ -88,7 +93,8 @@ def test_precision_fp32_on_cpu_mixed_on_cuda(monkeypatch) -> None:
 def test_device_cpu_end_to_end_records_device_and_precision(store: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     args = ["fit", "--data", str(store), "--out", str(run), "--ensemble", "2", "--epochs", "1"]
-    assert main(args + TINY_ARGS + ["--device", "cpu", "--json", str(tmp_path / "s.json")]) == 0
+    cmd = args + TINY_ARGS + ["--device", "cpu", "--precision", "fp32"]
+    assert main(cmd + ["--json", str(tmp_path / "s.json")]) == 0
     assert json.loads((tmp_path / "s.json").read_text())["complete"] is True
     h = json.loads((run / "metrics.json").read_text())["history"][-1]
     assert (h["device"], h["precision"]) == ("cpu", "fp32")
