@@ -309,8 +309,10 @@ def main() -> int:
     for impl, r in thr["impls"].items():
         print(f"{impl:<10} {r['s_per_step']:>7.3f} {r['crops_per_s']:>8.0f} {r['gflops']:>8.1f} "
               f"{100 * r['fraction_of_peak']:>7.1f}%")  # fmt: skip
-    print("speed-up over the reference: "
-          + ", ".join(f"{i} {v:.2f}x" for i, v in thr["speedup"].items()))
+    print(
+        "speed-up over the reference: "
+        + ", ".join(f"{i} {v:.2f}x" for i, v in thr["speedup"].items())
+    )
     if a.fit:
         res["fit"] = short_fits(a.fit, a.members, a.fit_epochs, a.fit_max_steps, a.fit_seed,
                                 a.threads)  # fmt: skip

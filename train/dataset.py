@@ -278,7 +278,7 @@ class Augmenter:
         row = (1, w * c)
         lo = (-mu * inv).repeat(w).view(row)
         hi = ((255 - mu) * inv).repeat(w).view(row)
-        bg = ((torch.tensor(self.background, dtype=torch.float32, device=dev) - mu) * inv)
+        bg = (torch.tensor(self.background, dtype=torch.float32, device=dev) - mu) * inv
         bg = bg.repeat(w).view(row)
         xr = x.reshape(*lead, h, w * c)
         if not cfg.enabled:
