@@ -312,7 +312,7 @@ def _add_sim(sub: Any) -> None:
     s.add_argument("--durable", action="store_true", help="fsync every commit")
     s.add_argument(
         "--start-radius", type=float, default=None, metavar="MM",
-        help="each demonstration starts uniformly within this many mm of its goal (default: 8; "
+        help="each demonstration starts uniformly within this many mm of its goal (default: 12; "
         "the paper's protocol is 5)",
     )  # fmt: skip
     cc.add_no_progress(s)

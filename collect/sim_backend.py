@@ -30,11 +30,12 @@ class SimStageConfig:
 
     # The start is uniform in a disc of this radius about the goal. The paper's operator started
     # within 5 mm, where its instruments erred 2-3 mm. Instruments at 1-2x the shipped errors
-    # start corrections up to 8-10 mm off, and a model that never saw such a start steers away
-    # from the goal beyond ~5 mm and can stop on a neighbouring wall. On development seeds and
-    # drawn instruments, 8 mm lifted IVS_A from 6 to 8 of 10 drawn instruments at 100 % with no
-    # loss on A (docs/WORLD.md); ``--start-radius 5`` records the paper's protocol.
-    start_radius_mm: float = 8.0
+    # start corrections up to 10-13 mm off, and a model that never saw such a start steers away
+    # from the goal beyond the demonstrations' radius and can stop on a neighbouring wall. On
+    # development seeds and ten drawn development instruments, 5 mm demonstrations held >= 97 %
+    # on 6 of 10, 8 mm on 8 and 12 mm on all 10, with A, B and C unchanged (docs/WORLD.md);
+    # ``--start-radius 5`` records the paper's protocol.
+    start_radius_mm: float = 12.0
     # True: the disc is centred where the encoders place the goal (the true start error then
     # adds the instrument's own 2-3 mm). False (default): centred on the true goal. On
     # development seeds the True variant trained a model no better on A/B/C or on drawn

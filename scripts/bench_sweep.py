@@ -1,6 +1,7 @@
 """Wall time of the paper's evaluation grid through ``ivs-deploy sweep``, engine by engine.
 
     python scripts/bench_sweep.py --models out/reproduce --trials 10
+    python scripts/bench_sweep.py --compare out/reproduce/sweep out/reproduce_ray/sweep
 
 Runs reproduce's 19 cells (UNCAL, CAL_A/B/C and IVS_A k = 4 on A, B, C; k = 1, 2, 4, 8 on A)
 with ``--trials`` trials each, once per ``--runs`` entry (``engine:workers``), each into a fresh
@@ -9,6 +10,10 @@ included), the cost per 1000 trials, Ray's overhead against the local engine wit
 workers, and the speed-up of the local engine from 1 to 2 workers; checks that every run gave
 the same per-trial outcomes. The machine's load average is printed too: other jobs sharing the
 cores slow every run.
+
+``--compare`` reads finished sweep folders of one spec instead (say the reproduction's, run once
+with each engine): each one's wall time from its ``sweep.json`` and whether its per-trial
+outcomes equal the first folder's.
 """
 
 from __future__ import annotations
@@ -35,7 +40,29 @@ def _outcomes(folder: Path) -> list[dict]:
     return sorted(rows, key=lambda r: (r["cell_key"], int(r["seed"])))
 
 
+def compare(folders: list[Path]) -> int:
+    """Wall time (from each ``sweep.json``) and per-trial outcomes of finished sweep folders
+    of one spec run by different engines, the first folder being the reference."""
+    runs = []
+    for f in folders:
+        manifest = json.loads((f / "sweep.json").read_text())
+        runs.append((f, manifest, _outcomes(f)))
+    ref_wall, ref_rows = runs[0][1]["wall_s"], runs[0][2]
+    print(f"{'folder':<34} {'engine':>7} {'workers':>7} {'trials':>6} {'wall s':>8} "
+          f"{'min/1000':>9} {'vs first':>9}  same outcomes")  # fmt: skip
+    same_all = True
+    for f, m, rows in runs:
+        n, wall = len(rows), m["wall_s"]
+        same = rows == ref_rows
+        same_all &= same
+        print(f"{str(f):<34} {m.get('engine', '?'):>7} {m.get('workers', '?')!s:>7} {n:>6} "
+              f"{wall:>8.1f} {wall / n * 1000 / 60:>9.1f} {wall / ref_wall - 1:>+9.1%}  {same}")  # fmt: skip
+    return 0 if same_all else 1
+
+
 def main() -> int:
+    if len(sys.argv) > 2 and sys.argv[1] == "--compare":
+        return compare([Path(p) for p in sys.argv[2:]])
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
