@@ -259,8 +259,19 @@ class Augmenter:
         """uint8 (..., S, S, 3) -> augmented float32 on the 0..255 scale."""
         return self.normalised(x, torch.zeros(3), torch.ones(3))
 
-    def normalised(self, x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    def normalised(
+        self,
+        x: torch.Tensor,
+        mean: torch.Tensor,
+        std: torch.Tensor,
+        dtype: torch.dtype = torch.float32,
+    ) -> torch.Tensor:
         """Augment and normalise in one chain: ``(augment(x) - mean) / std`` per channel.
+
+        The arithmetic is fp32 whatever ``dtype``; a lower ``dtype`` (bf16 for a bf16-autocast
+        step) only rounds the result as it is stored, exactly as autocast would round the fp32
+        result at the first convolution, so the step sees the same values with half the memory
+        traffic after the multiply-add.
 
         The normalisation is folded into the multiply-add, the clamp to [0, 255] becomes a clamp
         to the per-channel images of 0 and 255, and background pixels are set to the
@@ -282,7 +293,7 @@ class Augmenter:
         bg = bg.repeat(w).view(row)
         xr = x.reshape(*lead, h, w * c)
         if not cfg.enabled:
-            return torch.addcmul(lo, xr, inv.repeat(w).view(row)).view(x.shape)
+            return torch.addcmul(lo, xr, inv.repeat(w).view(row)).view(x.shape).to(dtype)
         if self.background == (0, 0, 0):  # the default: one reduction instead of eq + all
             keep = x.amax(dim=-1, keepdim=True) == 0
         else:
@@ -303,8 +314,10 @@ class Augmenter:
             sigma = torch.rand(*lead, 1, generator=self.gen, device=dev) * cfg.noise
             # per-channel noise scale: sigma / std_c, applied as sigma * inv_c on each row
             self._add_noise(y.view(-1, h, w * c), sigma.view(-1).tolist(), inv.repeat(w))
-        y = torch.clamp_(y, lo, hi)
-        return torch.where(keep, bg, y).view(x.shape)
+        if dtype == torch.float32:
+            return torch.where(keep, bg, torch.clamp_(y, lo, hi)).view(x.shape)
+        z = torch.clamp(y, lo, hi, out=torch.empty(y.shape, dtype=dtype, device=dev))
+        return torch.where(keep, bg.to(dtype), z, out=z).view(x.shape)
 
     def _add_noise(self, rows: torch.Tensor, sigma: list[float], inv_row: torch.Tensor) -> None:
         """Add ``sigma`` times a bank window, scaled per channel by ``inv_row``, to each image."""

@@ -303,7 +303,8 @@ class Learner:
         """One optimizer step on (K, B) frame indices; returns (3, K) loss, MSE, BCE."""
         t, prec = self.data, self.prec
         idx = torch.from_numpy(idx_np).to(t.device)
-        x = aug.normalised(t.crops[idx], self.model.mean, self.model.std)
+        dtype = prec.autocast_dtype or torch.float32  # autocast's rounding, done at the source
+        x = aug.normalised(t.crops[idx], self.model.mean, self.model.std, dtype)
         with torch.autocast(
             t.device.type, dtype=prec.autocast_dtype, enabled=prec.autocast_dtype is not None
         ):

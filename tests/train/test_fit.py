@@ -288,3 +288,42 @@ def test_a_few_steps_reduce_the_loss(store: Path, tmp_path: Path) -> None:
     res = fit(cfg)
     losses = [float(np.mean(h["train_loss"])) for h in res.history]
     assert losses[-1] < losses[0]
+
+
+def test_bf16_step_rounds_its_input_exactly_as_autocast_would() -> None:
+    """The bf16 step stores the augmented batch in bf16; the gradients equal those of feeding the
+    fp32 batch to the autocast region (where the first convolution would round it)."""
+    from train.device import StepPrecision
+    from train.fit import Learner, TrainTensors
+
+    rng = np.random.default_rng(0)
+    n, s = 24, TINY_MODEL.crop_size
+    crops = rng.integers(0, 256, (n, s, s, 3), dtype=np.uint8)
+    crops[:, :4] = 0  # background rows
+    data = DemoData(crops=crops, action=rng.normal(size=(n, 2)).astype(np.float32),
+                    term=(rng.random(n) < 0.3).astype(np.float32), moving=np.ones(n, bool),
+                    subtask=rng.integers(0, 2, n).astype(np.int64),
+                    episode=np.zeros(n, np.int64))  # fmt: skip
+    t = TrainTensors(data, torch.device("cpu"))
+    idx = rng.integers(0, n, (TINY_MODEL.members, 6))
+    bf16 = StepPrecision("bf16", torch.bfloat16, False)
+    torch.manual_seed(1)
+    model = Ensemble(replace(TINY_MODEL, dropout=0.0))
+    model.set_normalisation(torch.tensor([90.0, 60.0, 40.0]), torch.tensor([50.0, 40.0, 30.0]))
+    opt = torch.optim.SGD(model.parameters(), lr=0.0)
+    learner = Learner(model, opt, torch.amp.GradScaler("cpu", enabled=False), bf16, t)
+    learner.step(Augmenter(AugmentConfig(), (0, 0, 0), torch.Generator().manual_seed(5)), idx, 1.0)
+    got = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    aug = Augmenter(AugmentConfig(), (0, 0, 0), torch.Generator().manual_seed(5))
+    x = aug.normalised(t.crops[torch.from_numpy(idx)], model.mean, model.std)  # fp32
+    assert x.dtype == torch.float32
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a, logit = model.forward_members(x, t.subtask[torch.from_numpy(idx)], normalised=True)
+    a, logit = a.float(), logit.float()
+    ti = torch.from_numpy(idx)
+    mse = (a - t.action[ti]).pow(2).sum(-1).mean(1)
+    bce = F.binary_cross_entropy_with_logits(logit, t.term[ti], reduction="none").mean(1)
+    (mse + bce).sum().backward()
+    for g, p in zip(got, model.parameters(), strict=True):
+        assert torch.equal(g, p.grad)
