@@ -245,10 +245,15 @@ def cmd_sim(a: argparse.Namespace) -> int:
     from collect.sim_backend import SimStageConfig
 
     stage = None
+    over: dict = {}
     if a.start_radius is not None:
         if not (a.start_radius > 0 and a.start_radius <= 20):
             raise cc.UsageError(f"--start-radius {a.start_radius}: expected 0 < MM <= 20")
-        stage = SimStageConfig(start_radius_mm=a.start_radius)
+        over["start_radius_mm"] = a.start_radius
+    if a.start_spread is not None:
+        over["start_spread"] = a.start_spread
+    if over:
+        stage = SimStageConfig(**over)
     cfg = SimRecordConfig(
         out=Path(a.out), instrument=a.instrument or "A", protocol=_protocol(a), stage=stage,
         durable=a.durable, progress=not a.no_progress, allow_mixed=a.allow_mixed,
@@ -314,6 +319,11 @@ def _add_sim(sub: Any) -> None:
         "--start-radius", type=float, default=None, metavar="MM",
         help="each demonstration starts uniformly within this many mm of its goal (default: 12; "
         "the paper's protocol is 5)",
+    )  # fmt: skip
+    s.add_argument(
+        "--start-spread", choices=["area", "radius"], default=None,
+        help="starts uniform over the disc (area, the default) or in distance to the goal "
+        "(radius: as many near the goal as far out)",
     )  # fmt: skip
     cc.add_no_progress(s)
     cc.add_json(s, "the session summary")

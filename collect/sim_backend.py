@@ -36,6 +36,10 @@ class SimStageConfig:
     # on 6 of 10, 8 mm on 8 and 12 mm on all 10, with A, B and C unchanged (docs/WORLD.md);
     # ``--start-radius 5`` records the paper's protocol.
     start_radius_mm: float = 12.0
+    # How starts spread over the disc: "area" (uniform over it) or "radius" (distance to the goal
+    # uniform in [0, radius]: as many demonstrations per millimetre of distance near the goal as
+    # far out, so a wide disc does not thin out the starts that teach termination).
+    start_spread: str = "area"
     # True: the disc is centred where the encoders place the goal (the true start error then
     # adds the instrument's own 2-3 mm). False (default): centred on the true goal. On
     # development seeds the True variant trained a model no better on A/B/C or on drawn
@@ -47,6 +51,25 @@ class SimStageConfig:
     neighbours: tuple[int, int] = (2, 5)  # how many other pegs of the group carry blocks
     grasp_sigma_mm: float = 0.6  # place: std of the grasp error the block hangs with
     max_roll_rad: float = math.pi / 6  # jaw roll: the wall closest to roll 0, as deploy plans it
+
+    def __post_init__(self) -> None:
+        if self.start_spread not in ("area", "radius"):
+            raise ValueError(
+                f"SimStageConfig.start_spread must be 'area' or 'radius', got {self.start_spread!r}"
+            )
+        if not (math.isfinite(self.start_radius_mm) and self.start_radius_mm > 0):
+            raise ValueError(
+                f"SimStageConfig.start_radius_mm must be positive, got {self.start_radius_mm!r}"
+            )
+
+
+def start_offset(rng: np.random.Generator, cfg: SimStageConfig) -> np.ndarray:
+    """A demonstration's start relative to its goal (mm): a random direction, and a distance
+    spread over ``[0, start_radius_mm]`` as ``cfg.start_spread`` says."""
+    u = rng.uniform()
+    r = cfg.start_radius_mm * (u if cfg.start_spread == "radius" else math.sqrt(u))
+    a = rng.uniform(0, 2 * math.pi)
+    return r * np.array([math.cos(a), math.sin(a)])
 
 
 @dataclass
@@ -153,9 +176,8 @@ class SimBackend:
             if cfg.start_about_encoder_goal
             else self._setpoint_for(goal - offset, roll)
         )
-        r = cfg.start_radius_mm * math.sqrt(rng.uniform())
-        a, b_ang = rng.uniform(0, 2 * math.pi, 2)
-        start = goal_cmd + r * np.array([math.cos(a), math.sin(a)])
+        start = goal_cmd + start_offset(rng, cfg)
+        b_ang = rng.uniform(0, 2 * math.pi)
         pre = start - cfg.approach_mm * np.array([math.cos(b_ang), math.sin(b_ang)])
         w.stage.teleport_tool(_pose(w, pre, roll), down=False, jaw_open=trial.subtask == "pick")
         w.robot.move_to(_pose(w, start, roll), speed=cfg.approach_speed_mm_s)

@@ -150,3 +150,17 @@ def test_cli_sim_start_radius_is_recorded_and_checked(tmp_path: Path, capsys) ->
     assert DemoReader(out).attrs["producer"]["stage"]["start_radius_mm"] == 7.5
     assert main([*args, "--start-radius", "0", "-q"]) == 2
     assert "--start-radius" in capsys.readouterr().err
+
+
+def test_start_offsets_spread_over_area_or_distance() -> None:
+    import numpy as np
+
+    from collect.sim_backend import SimStageConfig, start_offset
+
+    for spread, median in (("area", 12 / np.sqrt(2)), ("radius", 6.0)):
+        cfg = SimStageConfig(start_radius_mm=12.0, start_spread=spread)
+        rng = np.random.default_rng(0)
+        d = np.hypot(*np.array([start_offset(rng, cfg) for _ in range(4000)]).T)
+        assert d.max() <= 12.0 and abs(np.median(d) - median) < 0.3, spread
+    with pytest.raises(ValueError, match="start_spread"):
+        SimStageConfig(start_spread="ring")
