@@ -33,8 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 REPORT_SEED = 80000  # reporting seeds: 80000 .. 80000 + trials - 1
-# The last run from an empty folder (2 cores, shared with other jobs while it ran).
-FRESH_RUN_MIN = "55.6 min, with other jobs sharing the 2 cores"
+# The last run from an empty folder on this project's 2-core machine.
+FRESH_RUN_MIN = "18.9 min (2 cores, no other jobs)"
 DEMO_SEED = 100
 PAPER_START_RADIUS_MM = 5.0  # the paper: "a random position within 5 mm of the goal"
 CAL_SEEDS = {"A": 11, "B": 12, "C": 13}
@@ -363,7 +363,7 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         "",
         *findings(res),
         "",
-        DIFFERENCES,
+        differences(res),
         "![success by policy and instrument](success.png)",
         "",
         "![correction distances](corrections.png)",
@@ -448,9 +448,33 @@ def _bench_infer(out: Path) -> dict[int, float]:
     }
 
 
-DIFFERENCES = """## Differences from the paper, and why
+def differences(res: dict) -> str:
+    """The *Differences* section; every number in it is computed from ``res``."""
+    insts = ("A", "B", "C")
+    cols = ("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")
+    off = [
+        abs(100 * res[(c, i)]["transfer_success_rate"] - PAPER_T2[i][j])
+        for i in insts
+        for j, c in enumerate(cols)
+        if c.startswith("CAL_") and c != f"CAL_{i}"
+    ]
+    flagged = [d for d in off if d > 10]
+    ivs = [res[("IVS", i)] for i in insts]
+    pick_upd = np.mean([s["pick"]["mean_updates"] for s in ivs])
+    pick_mm = np.mean([s["pick"]["mean_correction_distance_mm"] for s in ivs])
+    place_upd = np.mean([s["place"]["mean_updates"] for s in ivs])
+    tout = [s["place"]["correction_timeouts"] / max(1, s["place"]["corrections"]) for s in ivs]
+    hz8 = res.get(("k8", "A"), {}).get("update_hz_max")
+    if flagged:
+        cal_line = (
+            f"- **{len(flagged)} of the {len(off)} mismatched CAL cells differ from the paper by "
+            f"{min(flagged):.0f}–{max(flagged):.0f} points** (Table 2, (!))."
+        )
+    else:
+        cal_line = f"- **All {len(off)} mismatched CAL cells are within 10 points of the paper.**"
+    return f"""## Differences from the paper, and why
 
-- **Four mismatched CAL cells differ from the paper by 10–21 points** (Table 2, (!)). What a
+{cal_line} What a
   CAL fitted on instrument X does on Y depends on how the two instruments' errors differ, and
   the simulated instruments were calibrated to the paper's UNCAL column and to the *pattern* of
   the mismatched cells on development seeds, not fitted cell by cell (docs/WORLD.md). They
@@ -458,20 +482,20 @@ DIFFERENCES = """## Differences from the paper, and why
   above 1 and a base rotated −2.3° (its error over a transfer points sideways); B has a wide
   dead band in one wrist joint (1.4 mm, along 30° in the board frame) and cables that stretch
   short; C has strongly stretched cables (−4.3 %), backlash along y and a base rotated the
-  other way. So CAL_A on C adds A's sideways correction to C's own error (below UNCAL, as in
-  the paper), CAL_B and CAL_C on A over-correct backlash and stretch A hardly has (below UNCAL,
-  as in the paper), and CAL_B and CAL_C help each other partly (above UNCAL, as in the paper).
-  CAL_A on B gains less over UNCAL than in the paper: A's backlash is smaller relative to B's
-  here. Every mismatched cell lies on the same side of UNCAL as the paper's.
+  other way. So CAL_A on C adds A's sideways correction to C's own error, CAL_B and CAL_C on A
+  over-correct backlash and stretch A hardly has, and CAL_B and CAL_C help each other partly;
+  the findings above say which of them land on the paper's side of UNCAL.
 - **Place corrections take longer than the paper's** (Table 4): pick corrections are close to
-  the paper's (about 5.5 updates and 1.8 mm against 7.0 and 2.17 mm; the servo's pace of 0.4 of
-  a step per tick stands in for the dVRK not finishing a 1 mm move within a tick), but the mean
-  place correction is about twice the paper's. A minority of place corrections do not converge
-  and run to the servo's 8 s limit (`timeouts`, 4–9 % of places); they pull the mean up. The
+  the paper's (about {pick_upd:.1f} updates and {pick_mm:.1f} mm against {PAPER_T4["pick"][0]}
+  and {PAPER_T4["pick"][2]} mm; the servo's pace of 0.4 of a step per tick stands in for the
+  dVRK not finishing a 1 mm move within a tick), but the mean place correction takes
+  {place_upd / PAPER_T4["place"][0]:.1f} times the paper's {PAPER_T4["place"][0]} updates. A
+  minority of place corrections do not converge and run to the servo's 8 s limit (`timeouts`,
+  {100 * min(tout):.0f}–{100 * max(tout):.0f} % of places); they pull the mean up. The
   completion then still runs from where the tool is, and most of those blocks still seat.
 - **Update rate**: the loop runs at the paper's 10 Hz for every k, because compute is never the
-  limit here (`update_hz_max` above 100 Hz even for k = 8); the paper's rate fell to 7.1 Hz at
-  k = 8. Success still rises from k = 1 to k ≥ 2, as in the paper.
+  limit here (`update_hz_max` {f"{hz8:.0f} Hz" if hz8 else "above 10 Hz"} for k = 8); the
+  paper's rate fell to 7.1 Hz at k = 8.
 """
 
 
