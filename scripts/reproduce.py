@@ -3,7 +3,7 @@
     python scripts/reproduce.py --out out/reproduce [--trials 50]
 
 1. collect instrument A's 360 demonstrations (scripted supervisor) with the paper's protocol:
-   each starts within 5 mm of its goal (``ivs-collect sim``'s default is 8 mm, the setting that
+   each starts within 5 mm of its goal (``ivs-collect sim``'s default is 12 mm, the setting that
    generalises to instruments nobody tuned on, docs/WORLD.md; the reproduction keeps the paper's);
 2. train and export the ensemble: k = 8 (the ablation uses its first 1, 2, 4, 8 members) and a
    separately trained k = 4 model (the IVS rows);
