@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 REPORT_SEED = 80000  # reporting seeds: 80000 .. 80000 + trials - 1
 # The last run from an empty folder on this project's 2-core machine.
-FRESH_RUN_MIN = "18.9 min (2 cores, no other jobs)"
+FRESH_RUN_MIN = "17.2 min (2 cores, no other jobs)"
 DEMO_SEED = 100
 PAPER_START_RADIUS_MM = 5.0  # the paper: "a random position within 5 mm of the goal"
 CAL_SEEDS = {"A": 11, "B": 12, "C": 13}
