@@ -1,21 +1,24 @@
-"""Training-step throughput on this machine: the current step against the reference step (the
-step as first written), next to the machine's fp32 GEMM peak measured in the same run.
+"""Training-step throughput on this machine: the current step, in fp32 and in bf16, against the
+reference step (the step as first written), next to the machine's fp32 GEMM peak measured in the
+same run.
 
-Both steps train the default ensemble (k members, B crops per member per step) on the same
+All three steps train the default ensemble (k members, B crops per member per step) on the same
 crops with the same weights:
 
 * reference: augmentation as a chain of broadcast operations with fresh Gaussian noise for
   every pixel, the k member images copied into one channel stack for a ``groups=k`` first
   convolution, AdamW in its default (foreach) form, glibc's default malloc;
-* current: ``train.fit.Learner``, what ``ivs-train fit`` runs (docs/TRAINING.md says why it is
-  faster).
+* current: ``train.fit.Learner`` in fp32, what ``ivs-train fit`` runs on a CPU without AMX tiles
+  (docs/TRAINING.md says why it is faster);
+* bf16: the same Learner under bf16 autocast, what ``fit --precision auto`` runs on a CPU with
+  AMX tiles.
 
 Achieved GFLOP/s = FLOPs of one step (forward + backward, counted by torch's FlopCounterMode:
 the convolutions and matrix products of one member, times k) / seconds per step; the fraction is of the GEMM peak (best
-of several n = 2048 fp32 matrix products on the same threads). The two steps alternate round by
-round, so other load on the machine hits both alike; the median over rounds is reported.
+of several n = 2048 fp32 matrix products on the same threads). The steps alternate round by
+round, so other load on the machine hits them alike; the median over rounds is reported.
 
-With ``--fit STORE`` it also trains both steps for ``--fit-epochs`` on that demo store (same
+With ``--fit STORE`` it also trains each step for ``--fit-epochs`` on that demo store (same
 split, batches, schedule, seed) and reports the held-out metrics of each, as ``fit`` does.
 
     python scripts/bench_train.py [--threads 2] [--rounds 5] [--steps 4] [--json PATH]
@@ -48,15 +51,22 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from deploy.preprocess import PreprocessConfig  # noqa: E402
 from train.dataset import AugmentConfig, Augmenter, DemoData, load_demos, split_episodes  # noqa: E402
-from train.device import StepPrecision, keep_freed_memory  # noqa: E402
-from train.fit import FitConfig, Learner, TrainTensors, epoch_batches, predict  # noqa: E402
+from train.device import keep_freed_memory, resolve_precision  # noqa: E402
+from train.fit import (  # noqa: E402
+    FitConfig,
+    Learner,
+    TrainTensors,
+    epoch_batches,
+    learning_rate,
+    predict,
+)
 from train.metrics import evaluate  # noqa: E402
 from train.model import SUBTASKS, Ensemble, ModelConfig  # noqa: E402
 
 log = logging.getLogger("bench_train")
 IMPLS = ("reference", "current", "bf16")
-FP32 = StepPrecision("fp32", None, False)
-BF16 = StepPrecision("bf16", torch.bfloat16, False)
+FP32 = resolve_precision("fp32", torch.device("cpu"))
+BF16 = resolve_precision("bf16", torch.device("cpu"))
 
 
 # -- the reference step ------------------------------------------------------------------------
@@ -183,7 +193,7 @@ def step_flops(cfg: ModelConfig, batch: int) -> int:
 def throughput(
     members: int, batch: int, threads: int, rounds: int, steps: int, seed: int
 ) -> dict[str, Any]:
-    """Seconds per step of both impls (alternating), FLOPs per step and the GEMM peak."""
+    """Seconds per step of each impl (alternating), FLOPs per step and the GEMM peak."""
     torch.set_num_threads(threads)
     cfg = ModelConfig(members=members)
     data = synthetic_data(max(512, 2 * members * batch), cfg.crop_size, seed)
@@ -234,7 +244,7 @@ def throughput(
 
 def short_fits(store: str, members: int, epochs: int, max_steps: int | None, seed: int,
                threads: int) -> dict[str, Any]:  # fmt: skip
-    """Train both impls from the same start on the same batches; held-out metrics of each."""
+    """Train each impl from the same start on the same batches; held-out metrics of each."""
     torch.set_num_threads(threads)
     cfg = FitConfig(data=store, out="", model=ModelConfig(members=members), seed=seed,
                     epochs=epochs, max_steps_per_epoch=max_steps)  # fmt: skip
@@ -264,10 +274,9 @@ def short_fits(store: str, members: int, epochs: int, max_steps: int | None, see
             with memory_mode(impl):
                 batches = epoch_batches(data, split, cfg.batch_size, rng, max_steps)
                 for step, idx in enumerate(batches):
-                    frac = (epoch * len(batches) + step) / total
-                    cos = 0.5 * (1 + math.cos(math.pi * frac))
+                    lr = learning_rate(cfg, (epoch * len(batches) + step) / total)
                     for g in learner.opt.param_groups:
-                        g["lr"] = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * cos)
+                        g["lr"] = lr
                     learner.step(aug, idx, cfg.mu)
         train_s = time.perf_counter() - t1
         a, p = predict(model, data.crops[val], data.subtask[val])
@@ -289,7 +298,7 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=5, help="alternating timing rounds")
     p.add_argument("--steps", type=int, default=4, help="steps per impl per round")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, crops and batches")
-    p.add_argument("--fit", default=None, help="demo store: also train both for --fit-epochs")
+    p.add_argument("--fit", default=None, help="demo store: also train each for --fit-epochs")
     p.add_argument("--fit-epochs", type=int, default=2, help="epochs of the short fits")
     p.add_argument("--fit-max-steps", type=int, default=None, help="cap on steps per epoch")
     p.add_argument("--fit-seed", type=int, default=4, help="seed of the short fits")

@@ -44,7 +44,10 @@ PAPER_T1 = {  # instrument A: pick %, place %, s per transfer, successes/attempt
     "CAL": (97.9, 99.6, 9.5, "116/119", 97.5),
     "IVS": (99.2, 100.0, 10.2, "118/119", 99.2),
 }
-PAPER_T2 = {  # rows: instrument run on; columns: UNCAL, CAL_A, CAL_B, CAL_C, IVS_A
+INSTRUMENTS = ("A", "B", "C")
+T2_COLUMNS = ("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")  # Table 2, as PAPER_T2 orders them
+FLAG_POINTS = 10  # a cell further than this from the paper is marked (!)
+PAPER_T2 = {  # rows: instrument run on; columns: T2_COLUMNS
     "A": (72.6, 97.5, 48.1, 55.2, 99.2),
     "B": (31.3, 58.5, 98.3, 67.0, 99.2),
     "C": (47.2, 27.8, 81.6, 97.4, 100.0),
@@ -158,9 +161,6 @@ def calibrate(out: Path) -> dict[str, Path]:
     return cals
 
 
-INSTRUMENTS = ("A", "B", "C")
-
-
 def paper_spec(models: dict[int, Path], cals: dict[str, Path], trials: int, seed: int):
     """The paper's 19 evaluation cells as a sweep: UNCAL, CAL_A/B/C and IVS_A (k = 4) on A, B
     and C, and the first k = 1, 2, 4, 8 members of the k = 8 model on A."""
@@ -224,7 +224,7 @@ def pct(x: float) -> str:
 
 
 def flag(ours: float, paper: float) -> str:
-    return " (!)" if abs(ours - paper) > 10 else ""
+    return " (!)" if abs(ours - paper) > FLAG_POINTS else ""
 
 
 def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: float) -> str:
@@ -237,7 +237,7 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         f"(6 transfers left→right, then the transferred blocks back) on reporting seeds "
         f"{REPORT_SEED}..{REPORT_SEED + trials - 1}, which were never used for tuning. "
         "IVS was trained on instrument A only (360 scripted demonstrations). `(!)` marks a "
-        "number more than 10 points from the paper; see *Differences* below.",
+        f"number more than {FLAG_POINTS} points from the paper; see *Differences* below.",
         "",
     ]
     L += [
@@ -262,9 +262,9 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         "| run on | UNCAL | CAL_A | CAL_B | CAL_C | IVS_A |",
         "|---|---|---|---|---|---|",
     ]
-    for inst in ("A", "B", "C"):
+    for inst in INSTRUMENTS:
         cells = []
-        for j, col in enumerate(("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")):
+        for j, col in enumerate(T2_COLUMNS):
             v = 100 * res[(col, inst)]["transfer_success_rate"]
             p = PAPER_T2[inst][j]
             cells.append(f"{v:.1f} / {p}{flag(v, p)}")
@@ -306,7 +306,7 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         "|---|---|---|---|---|---|---|---|",
     ]
     means = {"pick": [], "place": []}
-    for inst in ("A", "B", "C"):
+    for inst in INSTRUMENTS:
         s = res[("IVS", inst)]
         row = [inst]
         for k in ("pick", "place"):
@@ -350,12 +350,11 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         "| policy | on A | on B | on C |",
         "|---|---|---|---|",
     ]
-    for col in ("UNCAL", "CAL_A", "CAL_B", "CAL_C"):
+    for col in T2_COLUMNS[:-1]:
         L.append(
             f"| {col} | "
             + " | ".join(
-                f"{res[(col, i)]['tip_error']['all']['target_mean_mm']:.2f}"
-                for i in ("A", "B", "C")
+                f"{res[(col, i)]['tip_error']['all']['target_mean_mm']:.2f}" for i in INSTRUMENTS
             )
             + " |"
         )
@@ -378,7 +377,7 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
 
 def findings(res: dict) -> list[str]:
     """The paper's qualitative findings, each checked against this run's numbers."""
-    insts = ("A", "B", "C")
+    insts = INSTRUMENTS
     t = {k: 100 * v["transfer_success_rate"] for k, v in res.items()}
 
     def line(ok: bool, text: str) -> str:
@@ -450,16 +449,14 @@ def _bench_infer(out: Path) -> dict[int, float]:
 
 def differences(res: dict) -> str:
     """The *Differences* section; every number in it is computed from ``res``."""
-    insts = ("A", "B", "C")
-    cols = ("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")
     off = [
         abs(100 * res[(c, i)]["transfer_success_rate"] - PAPER_T2[i][j])
-        for i in insts
-        for j, c in enumerate(cols)
+        for i in INSTRUMENTS
+        for j, c in enumerate(T2_COLUMNS)
         if c.startswith("CAL_") and c != f"CAL_{i}"
     ]
-    flagged = [d for d in off if d > 10]
-    ivs = [res[("IVS", i)] for i in insts]
+    flagged = [d for d in off if d > FLAG_POINTS]
+    ivs = [res[("IVS", i)] for i in INSTRUMENTS]
     pick_upd = np.mean([s["pick"]["mean_updates"] for s in ivs])
     pick_mm = np.mean([s["pick"]["mean_correction_distance_mm"] for s in ivs])
     place_upd = np.mean([s["place"]["mean_updates"] for s in ivs])
@@ -471,7 +468,7 @@ def differences(res: dict) -> str:
             f"{min(flagged):.0f}–{max(flagged):.0f} points** (Table 2, (!))."
         )
     else:
-        cal_line = f"- **All {len(off)} mismatched CAL cells are within 10 points of the paper.**"
+        cal_line = f"- **All {len(off)} mismatched CAL cells are within {FLAG_POINTS} points of the paper.**"
     return f"""## Differences from the paper, and why
 
 {cal_line} What a
@@ -505,11 +502,10 @@ def plots(out: Path, res: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cols = ("UNCAL", "CAL_A", "CAL_B", "CAL_C", "IVS")
     fig, ax = plt.subplots(figsize=(8, 3.6))
     w = 0.16
-    for j, col in enumerate(cols):
-        vals = [100 * res[(col, i)]["transfer_success_rate"] for i in ("A", "B", "C")]
+    for j, col in enumerate(T2_COLUMNS):
+        vals = [100 * res[(col, i)]["transfer_success_rate"] for i in INSTRUMENTS]
         ax.bar(np.arange(3) + (j - 2) * w, vals, w, label=col)
     ax.set_xticks(range(3), ["instrument A", "instrument B", "instrument C"])
     ax.set_ylabel("transfer success %")
@@ -521,7 +517,7 @@ def plots(out: Path, res: dict) -> None:
     plt.close(fig)
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.2), sharey=True)
     for ax, kind in zip(axes, ("pick", "place"), strict=True):
-        for inst in ("A", "B", "C"):
+        for inst in INSTRUMENTS:
             d = res[("IVS", inst)]["correction_distances_mm"][kind]
             ax.hist(d, bins=np.arange(0, 8.5, 0.5), histtype="step", label=inst)
         ax.set_title(f"{kind}: commanded correction distance")

@@ -320,6 +320,12 @@ class Learner:
         return torch.stack([loss, mse, bce]).detach().double()
 
 
+def learning_rate(cfg: FitConfig, frac: float) -> float:
+    """The schedule: cosine decay from ``cfg.lr`` to ``cfg.lr * cfg.lr_final`` as the fraction
+    ``frac`` of all training steps done goes from 0 to 1."""
+    return cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
 def _train_epoch(
     cfg: FitConfig,
     learner: Learner,
@@ -337,8 +343,7 @@ def _train_epoch(
         batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step", disable=not cfg.progress
     )
     for step, idx_np in enumerate(bar):
-        frac = (epoch * steps_per_epoch + step) / max(1, total_steps)
-        lr = cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * frac)))
+        lr = learning_rate(cfg, (epoch * steps_per_epoch + step) / max(1, total_steps))
         for g in learner.opt.param_groups:
             g["lr"] = lr
         losses = learner.step(aug, idx_np, cfg.mu)
