@@ -5,7 +5,7 @@ set shell := ["bash", "-euo", "pipefail", "-c"]
 py := ".venv/bin/python"
 bin := ".venv/bin"
 # The validated pipeline: demos (seed 100, starting within 12 mm of the goal) -> k = 4 fit (seed 4) ->
-# export (its defaults: omega 0.9, kappa 4). `just reproduce` trains its k = 4 model the same way
+# export (its defaults: the paper's omega 0.7, kappa 3). `just reproduce` trains its k = 4 model the same way
 # but on demos with the paper's 5 mm start radius (docs/WORLD.md says why the two differ).
 store := "data/demos_A"
 run := "runs/ivs_A_k4"

@@ -93,7 +93,8 @@ def test_justfile_paths_form_one_pipeline() -> None:
     assert _flag(export, "--run") == _flag(train_, "--out")
     assert _flag(eval_ivs, "--model") == _flag(export, "--out") == _flag(replay, "--model")
     # the validated recipe: demo seed 100, fit seed 4, and the termination rule is the tools'
-    # own default (omega 0.9 / kappa 4), so the README's commands typed as written give it too
+    # own default (the paper's omega 0.7 / kappa 3), so the README's commands typed as written
+    # give it too
     assert _flag(collect_sim, "--seed") == "100" and _flag(train_, "--seed") == "4"
     assert "--omega" not in export and "--kappa" not in export
     from dataclasses import fields
@@ -101,7 +102,7 @@ def test_justfile_paths_form_one_pipeline() -> None:
     from train.fit import FitConfig
 
     defaults = {f.name: f.default for f in fields(FitConfig)}
-    assert (defaults["omega"], defaults["kappa"]) == (0.9, 4)
+    assert (defaults["omega"], defaults["kappa"]) == (0.7, 3)
     for cmd in (collect_sim, train_, export, eval_ivs, replay):
         tool = Path(cmd[0]).name
         PARSERS[tool]().parse_args(cmd[1:])

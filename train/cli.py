@@ -52,6 +52,17 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--batch-size", type=int, default=None, help="frames per member per step")
     f.add_argument("--lr", type=float, default=None, help="learning rate (None: FitConfig's)")
     f.add_argument("--mu", type=float, default=None, help="termination loss weight")
+    f.add_argument(
+        "--nu", type=float, default=None, metavar="MM", help="termination label radius (mm)"
+    )
+    f.add_argument(
+        "--lambda",
+        dest="lambda_mm",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="action label length (mm)",
+    )
     f.add_argument("--threads", type=int, default=None, help="torch threads (CPU)")
     f.add_argument(
         "--device",
@@ -158,6 +169,8 @@ def build_fit_config(a: argparse.Namespace) -> FitConfig:
             batch_size=a.batch_size,
             lr=a.lr,
             mu=a.mu,
+            nu_mm=a.nu,
+            lambda_mm=a.lambda_mm,
             threads=a.threads,
             val_fraction=a.val_fraction,
             member_fraction=a.member_fraction,

@@ -83,7 +83,7 @@ class FitConfig:
     model: ModelConfig = field(default_factory=ModelConfig)  # architecture, incl. k members
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)  # crop + colour crop
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # photometric only
-    epochs: int = 6  # passes over each member's training frames
+    epochs: int = 10  # passes over each member's training frames (6 vs 10: docs/WORLD.md)
     batch_size: int = 32  # frames per member per step
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to lr * lr_final)
     lr_final: float = 0.05  # final learning rate as a fraction of lr
@@ -94,11 +94,11 @@ class FitConfig:
     member_fraction: float = 5 / 6  # fraction of the remaining trajectories each member draws
     lambda_mm: float = LAMBDA_MM  # action length (mm)
     nu_mm: float = NU_MM  # termination radius (mm)
-    # Termination rule (metrics, exported default). The paper's 0.7 / 3 of 4 stops corrections
-    # early in the simulator (development seeds: 84.9-95.2 % transfers against 98.7-100 % with
-    # 0.9 / 4; docs/WORLD.md), so the validated default asks every member to be sure.
-    omega: float = 0.9  # member termination threshold
-    kappa: int = 4  # members that must agree to terminate (capped at k)
+    # Termination rule (metrics, exported default): the paper's 0.7 with 3 of 4 members. With
+    # nu = 1.5 mm it transfers 99.0-100 % on development seeds; with the paper's nu = 2 mm the
+    # same rule stops places too far off the peg (83-99 %; docs/WORLD.md).
+    omega: float = 0.7  # member termination threshold
+    kappa: int = 3  # members that must agree to terminate (capped at k)
     only_accepted: bool = True  # skip episodes the operator rejected
     skip_bad_episodes: bool = False  # leave out episodes the store's reader refuses, else stop
     max_steps_per_epoch: int | None = None  # cap on steps per epoch (tests, smoke runs)
@@ -123,6 +123,10 @@ class FitConfig:
             raise ValueError("need lr > 0, 0 < lr_final <= 1, mu >= 0")
         if not 0 < self.omega <= 1 or self.kappa < 1:
             raise ValueError("need 0 < omega <= 1 and kappa >= 1")
+        if not (self.lambda_mm > 0 and self.nu_mm >= 0):
+            raise ValueError(
+                f"need lambda_mm > 0 and nu_mm >= 0, got {self.lambda_mm}, {self.nu_mm}"
+            )
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
         if self.precision not in PRECISIONS:

@@ -247,7 +247,7 @@ def test_fit_cli_writes_a_complete_run(store: Path, tmp_path: Path, capsys) -> N
     metrics = json.loads((run / "metrics.json").read_text())
     assert len(metrics["history"]) == 2 and metrics["complete"]
     val = metrics["history"][-1]["val"]
-    assert len(val["members"]) == 2 and val["kappa"] == 2 and val["omega"] == 0.9
+    assert len(val["members"]) == 2 and val["kappa"] == 2 and val["omega"] == 0.7
     for key in ("angle_mean_deg", "precision", "recall"):
         assert key in val["ensemble"] and key in val["members"][0]
     split = json.loads((run / "split.json").read_text())
@@ -281,6 +281,19 @@ def test_resume_refuses_a_different_config(store: Path, tmp_path: Path) -> None:
         fit(tiny_cfg(store, tmp_path / "r", epochs=1, lr=5e-4))
     with pytest.raises(FileExistsError):
         fit(tiny_cfg(store, tmp_path / "r", epochs=1, resume=False))
+
+
+def test_label_lengths_come_from_the_command_line_and_are_checked(tmp_path: Path) -> None:
+    from train.cli import _parser, build_fit_config
+
+    a = _parser().parse_args(["fit", "--data", "s", "--out", "r", "--nu", "1.2"])
+    cfg = build_fit_config(a)
+    assert (cfg.nu_mm, cfg.lambda_mm) == (1.2, FitConfig.lambda_mm)
+    a = _parser().parse_args(["fit", "--data", "s", "--out", "r", "--lambda", "0.8"])
+    assert build_fit_config(a).lambda_mm == 0.8
+    for bad in ({"nu_mm": -0.1}, {"lambda_mm": 0.0}, {"nu_mm": float("nan")}):
+        with pytest.raises(ValueError, match="nu_mm"):
+            FitConfig(data="s", out="r", **bad)
 
 
 def test_a_few_steps_reduce_the_loss(store: Path, tmp_path: Path) -> None:
