@@ -58,7 +58,7 @@ eval-uncal instrument="A" *args:
 
 # IVS on one instrument with the exported model (reporting seeds 60000+).
 eval-ivs instrument="A" *args:
-    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first (about 5 min), or copy out/reproduce/ivs_A_k4.onnx there" >&2; exit 1; }
+    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first (about 12 min), or copy out/reproduce/ivs_A_k4.onnx there" >&2; exit 1; }
     {{bin}}/ivs-deploy eval --policy ivs --model {{model}} --instrument {{instrument}} --trials 30 --seed 60000 --json out/ivs_{{instrument}}.json --plot out/ivs_{{instrument}}.png {{args}}
 
 # Re-run one IVS trial and render it (seed as in eval's per-trial rows).

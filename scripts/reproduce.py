@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 REPORT_SEED = 80000  # reporting seeds: 80000 .. 80000 + trials - 1
 # The last run from an empty folder on this project's 2-core machine.
-FRESH_RUN_MIN = "17.2 min (2 cores, no other jobs)"
+FRESH_RUN_MIN = "38.8 min (2 cores without AMX, no other jobs)"
 DEMO_SEED = 100
 PAPER_START_RADIUS_MM = 5.0  # the paper: "a random position within 5 mm of the goal"
 CAL_SEEDS = {"A": 11, "B": 12, "C": 13}
@@ -470,7 +470,9 @@ def differences(res: dict) -> str:
     pick_upd = np.mean([s["pick"]["mean_updates"] for s in ivs])
     pick_mm = np.mean([s["pick"]["mean_correction_distance_mm"] for s in ivs])
     place_upd = np.mean([s["place"]["mean_updates"] for s in ivs])
+    place_mm = np.mean([s["place"]["mean_correction_distance_mm"] for s in ivs])
     tout = [s["place"]["correction_timeouts"] / max(1, s["place"]["corrections"]) for s in ivs]
+    efficiency_line = efficiency_difference(pick_upd, pick_mm, place_upd, place_mm, tout)
     hz8 = res.get(("k8", "A"), {}).get("update_hz_max")
     if flagged:
         cal_line = (
@@ -492,18 +494,38 @@ def differences(res: dict) -> str:
   other way. So CAL_A on C adds A's sideways correction to C's own error, CAL_B and CAL_C on A
   over-correct backlash and stretch A hardly has, and CAL_B and CAL_C help each other partly;
   the findings above say which of them land on the paper's side of UNCAL.
-- **Place corrections take longer than the paper's** (Table 4): pick corrections are close to
-  the paper's (about {pick_upd:.1f} updates and {pick_mm:.1f} mm against {PAPER_T4["pick"][0]}
-  and {PAPER_T4["pick"][2]} mm; the servo's pace of 0.4 of a step per tick stands in for the
-  dVRK not finishing a 1 mm move within a tick), but the mean place correction takes
-  {place_upd / PAPER_T4["place"][0]:.1f} times the paper's {PAPER_T4["place"][0]} updates. A
-  minority of place corrections do not converge and run to the servo's 8 s limit (`timeouts`,
-  {100 * min(tout):.0f}–{100 * max(tout):.0f} % of places); they pull the mean up. The
-  completion then still runs from where the tool is, and most of those blocks still seat.
+{efficiency_line}
 - **Update rate**: the loop runs at the paper's 10 Hz for every k, because compute is never the
   limit here (`update_hz_max` {f"{hz8:.0f} Hz" if hz8 else "above 10 Hz"} for k = 8); the
   paper's rate fell to 7.1 Hz at k = 8.
 """
+
+
+def _versus(ours: float, paper: float) -> str:
+    """'about the paper's', 'fewer than'/'more than' at a factor 1.5 either way."""
+    r = ours / paper
+    return "more than" if r > 1.5 else "fewer than" if r < 1 / 1.5 else "about"
+
+
+def efficiency_difference(
+    pick_upd: float, pick_mm: float, place_upd: float, place_mm: float, tout: list[float]
+) -> str:
+    """The Table 4 bullet of *Differences*, worded from the numbers (paper: PAPER_T4)."""
+    (p_upd, _, p_mm), (q_upd, _, q_mm) = PAPER_T4["pick"], PAPER_T4["place"]
+    lines = [
+        f"- **Correction lengths** (Table 4): pick corrections take {pick_upd:.1f} updates and "
+        f"{pick_mm:.2f} mm on average ({_versus(pick_upd, p_upd)} the paper's {p_upd} and "
+        f"{p_mm} mm), place corrections {place_upd:.1f} updates and {place_mm:.2f} mm "
+        f"({_versus(place_upd, q_upd)} the paper's {q_upd} and {q_mm} mm). The servo's pace of "
+        "0.4 of a step per tick stands in for the dVRK not finishing a 1 mm move within a tick."
+    ]
+    if max(tout) > 0:
+        lines.append(
+            f"  {100 * min(tout):.0f}–{100 * max(tout):.0f} % of place corrections do not "
+            "converge and run to the servo's 8 s limit (`timeouts`); they pull the mean up, and "
+            "the completion then still runs from where the tool is."
+        )
+    return "\n".join(lines)
 
 
 def plots(out: Path, res: dict) -> None:
