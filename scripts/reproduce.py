@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import time
@@ -39,7 +38,6 @@ FRESH_RUN_MIN = "38.8 min (2 cores without AMX, no other jobs)"
 DEMO_SEED = 100
 PAPER_START_RADIUS_MM = 5.0  # the paper: "a random position within 5 mm of the goal"
 CAL_SEEDS = {"A": 11, "B": 12, "C": 13}
-PAPER_KAPPA_FRACTION = 3 / 4  # the paper: kappa = 3 of k = 4 members must agree
 
 PAPER_T1 = {  # instrument A: pick %, place %, s per transfer, successes/attempts, transfer %
     "UNCAL": (96.3, 75.7, 8.7, "77/106", 72.6),
@@ -104,9 +102,14 @@ def _episodes(store: Path) -> int:
         return 0
 
 
-def paper_kappa(k: int) -> int:
-    """The paper's vote, 3 of every 4 members, for a k-member model (k = 8: 6)."""
-    return math.ceil(PAPER_KAPPA_FRACTION * k)
+def fit_kappa(k: int) -> int:
+    """``ivs-train fit``'s vote (kappa of its default k members) as the same fraction of k
+    members, rounded up the way deploy scales it (3 of 4: k = 8 -> 6)."""
+    from deploy.onnx_policy import default_kappa
+    from train.fit import FitConfig
+    from train.model import ModelConfig
+
+    return default_kappa(FitConfig.kappa, ModelConfig().members, k)
 
 
 def train_models(out: Path, store: Path, epochs: int | None) -> dict[int, Path]:
@@ -137,7 +140,7 @@ def train_models(out: Path, store: Path, epochs: int | None) -> dict[int, Path]:
                 "--out",
                 str(model),
                 "--kappa",
-                str(paper_kappa(k)),
+                str(fit_kappa(k)),
             )
         models[k] = model
     return models
@@ -234,7 +237,7 @@ def flag(ours: float, paper: float) -> str:
 
 def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: float) -> str:
     from train.fit import FitConfig  # the rule and labels the models were trained with
-    from train.labels import NU_MM
+    from train.model import ModelConfig
 
     L = [
         "# IVS in simulation: the paper's tables reproduced",
@@ -245,8 +248,9 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         f"(6 transfers left→right, then the transferred blocks back) on reporting seeds "
         f"{REPORT_SEED}..{REPORT_SEED + trials - 1}, which were never used for tuning. "
         "IVS was trained on instrument A only (360 scripted demonstrations) with `ivs-train fit`'s "
-        f"defaults (termination labels within ν = {NU_MM} mm) and votes by the paper's rule "
-        f"(ω = {FitConfig.omega}, κ = 3 of every 4 members). `(!)` marks a "
+        f"defaults (termination labels within ν = {FitConfig.nu_mm} mm) and votes by the paper's "
+        f"rule (ω = {FitConfig.omega}, κ = {FitConfig.kappa} of every {ModelConfig().members} "
+        "members). `(!)` marks a "
         f"number more than {FLAG_POINTS} points from the paper; see *Differences* below.",
         "",
     ]

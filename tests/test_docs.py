@@ -114,7 +114,8 @@ def test_justfile_paths_form_one_pipeline() -> None:
 
 # Files owned elsewhere that still cite documents outside the repository; empty it as they go.
 CITATIONS_PENDING: set[str] = set()  # files allowed to cite outside documents: none
-CITATION = re.compile(r"BRIEF|\bissue[ -]\d|the lead\b|lead's|shared/")
+# Each word is spelled with a one-letter class so that this line does not match itself.
+CITATION = re.compile(r"B[R]IEF|\bissue[ -]\d|the l[e]ad\b|l[e]ad's|share[d]/")
 
 
 def test_no_citations_of_documents_outside_the_repository() -> None:
@@ -126,7 +127,7 @@ def test_no_citations_of_documents_outside_the_repository() -> None:
         pytest.skip("not a git checkout")
     bad = []
     for rel in tracked:
-        if rel in CITATIONS_PENDING or rel == "tests/test_docs.py":
+        if rel in CITATIONS_PENDING:
             continue
         text = (ROOT / rel).read_text(errors="replace")
         bad += [f"{rel}:{i}" for i, ln in enumerate(text.splitlines(), 1) if CITATION.search(ln)]

@@ -283,7 +283,7 @@ def test_resume_refuses_a_different_config(store: Path, tmp_path: Path) -> None:
         fit(tiny_cfg(store, tmp_path / "r", epochs=1, resume=False))
 
 
-def test_label_lengths_come_from_the_command_line_and_are_checked(tmp_path: Path) -> None:
+def test_label_lengths_come_from_the_command_line_and_are_checked() -> None:
     from train.cli import _parser, build_fit_config
 
     a = _parser().parse_args(["fit", "--data", "s", "--out", "r", "--nu", "1.2"])
