@@ -22,6 +22,8 @@ sys.path.insert(0, str(ROOT / "tests" / "deploy"))  # the regression test owns t
 
 from test_ivs_regression import MODEL, SIDECAR, crops_digest, reference_crops  # noqa: E402
 
+from train.fit import FitConfig  # noqa: E402
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(
@@ -29,9 +31,9 @@ def main() -> None:
     )
     ap.add_argument("--data", default="data/demos_A", help="demo store")
     ap.add_argument("--run", default="runs/regress_A_k4", help="run directory")
-    ap.add_argument("--epochs", type=int, default=6, help="training epochs")
-    ap.add_argument("--omega", type=float, default=0.9, help="termination threshold (as FitConfig)")
-    ap.add_argument("--kappa", type=int, default=4, help="members that must agree")
+    ap.add_argument("--epochs", type=int, default=FitConfig.epochs, help="training epochs")
+    ap.add_argument("--omega", type=float, default=FitConfig.omega, help="termination threshold")
+    ap.add_argument("--kappa", type=int, default=FitConfig.kappa, help="members that must agree")
     args = ap.parse_args()
     bin_ = Path(sys.executable).parent
     subprocess.run(
@@ -55,7 +57,19 @@ def main() -> None:
     )
     MODEL.parent.mkdir(parents=True, exist_ok=True)
     subprocess.run(
-        [str(bin_ / "ivs-train"), "export", "--run", args.run, "--out", str(MODEL)], check=True
+        [
+            str(bin_ / "ivs-train"),
+            "export",
+            "--run",
+            args.run,
+            "--out",
+            str(MODEL),
+            "--omega",
+            str(args.omega),
+            "--kappa",
+            str(args.kappa),
+        ],
+        check=True,
     )
     from deploy.onnx_policy import OnnxEnsemble
 

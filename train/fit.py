@@ -95,7 +95,7 @@ class FitConfig:
     lambda_mm: float = LAMBDA_MM  # action length (mm)
     nu_mm: float = NU_MM  # termination radius (mm)
     # Termination rule (metrics, exported default): the paper's 0.7 with 3 of 4 members. With
-    # nu = 1.5 mm it transfers 99.0-100 % on development seeds; with the paper's nu = 2 mm the
+    # nu = 1.25 mm it transfers 99.6-100 % on development seeds; with the paper's nu = 2 mm the
     # same rule stops places too far off the peg (83-99 %; docs/WORLD.md).
     omega: float = 0.7  # member termination threshold
     kappa: int = 3  # members that must agree to terminate (capped at k)

@@ -45,11 +45,12 @@ __all__ = [
 
 LAMBDA_MM = 1.0
 """lambda: length of a corrective action (mm), the paper's 1 mm."""
-NU_MM = 1.5
+NU_MM = 1.25
 """nu: termination radius around the final position (mm). The paper used 2 mm; in the
-simulator, place demonstrations end up to 1.6 mm off the peg, so 2 mm labels frames up to
-3.6 mm off "done" where a drop seats within 2.95 mm, and 1.5 mm is what lets the paper's
-termination rule (omega 0.7, kappa 3) work (docs/WORLD.md has the development-seed table)."""
+simulator, place demonstrations end up to 1.6 mm off the peg and a drop seats within 2.95 mm,
+so 2 mm labels frames up to 3.6 mm off "done" that would not seat, while 1.25 mm keeps every
+"done" frame within 2.85 mm, and is what lets the paper's termination rule (omega 0.7,
+kappa 3) work (docs/WORLD.md has the development-seed table)."""
 ZERO_MM = 1e-6
 """Distances at or below this count as zero (no direction defined)."""
 

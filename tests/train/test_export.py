@@ -87,7 +87,7 @@ def test_metadata_describes_the_artifact(run: tuple[Path, Path], onnx_path: Path
     }
     assert md["subtasks"] == ["pick", "place"] and md["members"] == 3
     assert PreprocessConfig.from_dict(md["preprocess"]) == PRE
-    assert (md["lambda_mm"], md["nu_mm"], md["omega"], md["kappa"]) == (1.0, 1.5, 0.7, 3)
+    assert (md["lambda_mm"], md["nu_mm"], md["omega"], md["kappa"]) == (1.0, 1.25, 0.7, 3)
     assert md["rate_hz"] == 10.0
     assert md["data_fingerprint"] == DemoReader(store).fingerprint()
     assert isinstance(md["git_rev"], str) and md["git_rev"]

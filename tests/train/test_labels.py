@@ -94,10 +94,10 @@ def test_return_to_start_is_zero_action() -> None:
 
 def test_paper_example_termination_fraction() -> None:
     # A straight 5 mm approach sampled every 0.5 mm: with the paper's nu = 2 mm the last five
-    # points are terminal, with the default 1.5 mm the last four.
+    # points are terminal, with the default 1.25 mm the last three.
     p = np.stack([np.linspace(5, 0, 11), np.zeros(11)], axis=1)
     assert term_labels(p, nu=2.0).tolist() == [0] * 6 + [1] * 5
-    assert NU_MM == 1.5 and term_labels(p).tolist() == [0] * 7 + [1] * 4
+    assert NU_MM == 1.25 and term_labels(p).tolist() == [0] * 8 + [1] * 3
 
 
 @pytest.mark.parametrize("bad", [np.zeros((0, 2)), np.zeros((3,)), np.array([[np.nan, 0.0]])])
