@@ -47,7 +47,8 @@ LAMBDA_MM = 1.0
 """lambda: length of a corrective action (mm), the paper's 1 mm."""
 NU_MM = 1.25
 """nu: termination radius around the final position (mm). The paper used 2 mm; in the
-simulator, place demonstrations end up to 1.6 mm off the peg and a drop seats within 2.95 mm,
+simulator, place demonstrations end when the block looks within 0.8-1.6 mm of the peg
+(collect.operators.SupervisorConfig) and a drop seats within 2.95 mm (sim2d.geometry),
 so 2 mm labels frames up to 3.6 mm off "done" that would not seat, while 1.25 mm keeps every
 "done" frame within 2.85 mm, and is what lets the paper's termination rule (omega 0.7,
 kappa 3) work (docs/WORLD.md has the development-seed table)."""

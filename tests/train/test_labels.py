@@ -8,6 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from collect.operators import SupervisorConfig
+from sim2d.geometry import PLACE_TOL_MM
 from train.labels import LAMBDA_MM, NU_MM, action_labels, extract, target_indices, term_labels
 
 coords = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False, width=32)
@@ -98,6 +100,16 @@ def test_paper_example_termination_fraction() -> None:
     p = np.stack([np.linspace(5, 0, 11), np.zeros(11)], axis=1)
     assert term_labels(p, nu=2.0).tolist() == [0] * 6 + [1] * 5
     assert NU_MM == 1.25 and term_labels(p).tolist() == [0] * 8 + [1] * 3
+
+
+def test_default_nu_labels_done_only_where_a_drop_seats() -> None:
+    # A scripted place demonstration ends once the block looks within the supervisor's place
+    # end tolerance of the peg; a frame within nu of that end is then at most their sum off the
+    # peg, which must be inside the distance a drop seats within (else "done" is taught where a
+    # drop misses, the failure the default nu exists to avoid).
+    farthest_end = max(SupervisorConfig().place_end_tol_mm)
+    assert NU_MM + farthest_end <= PLACE_TOL_MM
+    assert 2.0 + farthest_end > PLACE_TOL_MM  # the paper's nu would not be
 
 
 @pytest.mark.parametrize("bad", [np.zeros((0, 2)), np.zeros((3,)), np.array([[np.nan, 0.0]])])
