@@ -515,18 +515,23 @@ def efficiency_difference(
     pick_upd: float, pick_mm: float, place_upd: float, place_mm: float, tout: list[float]
 ) -> str:
     """The Table 4 bullet of *Differences*, worded from the numbers (paper: PAPER_T4)."""
+    from deploy.servo import ServoConfig  # the servo every cell ran with (its defaults)
+
+    servo = ServoConfig()
     (p_upd, _, p_mm), (q_upd, _, q_mm) = PAPER_T4["pick"], PAPER_T4["place"]
     lines = [
         f"- **Correction lengths** (Table 4): pick corrections take {pick_upd:.1f} updates and "
         f"{pick_mm:.2f} mm on average ({_versus(pick_upd, p_upd)} the paper's {p_upd} and "
         f"{p_mm} mm), place corrections {place_upd:.1f} updates and {place_mm:.2f} mm "
         f"({_versus(place_upd, q_upd)} the paper's {q_upd} and {q_mm} mm). The servo's pace of "
-        "0.4 of a step per tick stands in for the dVRK not finishing a 1 mm move within a tick."
+        f"{servo.pace:g} of a step per tick stands in for the dVRK not finishing a 1 mm move "
+        "within a tick."
     ]
     if max(tout) > 0:
         lines.append(
             f"  {100 * min(tout):.0f}–{100 * max(tout):.0f} % of place corrections do not "
-            "converge and run to the servo's 8 s limit (`timeouts`); they pull the mean up, and "
+            f"converge and run to the servo's {servo.time_limit_s:g} s limit (`timeouts`); they "
+            "pull the mean up, and "
             "the completion then still runs from where the tool is."
         )
     return "\n".join(lines)
