@@ -24,6 +24,7 @@ from . import cli_common as cc
 from .daemon import add_serve_args
 from .dvrk import add_hardware_args
 from .eval import EvalConfig, evaluate
+from .servo import ServoConfig
 from .stats import format_rate
 from .sweep_cli import add_sweep_args
 
@@ -59,7 +60,8 @@ def format_summary(s: dict) -> str:
                 (
                     f"{kind} correction",
                     f"{c['mean_updates']:.1f} updates, {c['mean_correction_time_s']:.2f} s, "
-                    f"{c['mean_correction_distance_mm']:.2f} mm, {c['correction_timeouts']} timeouts",
+                    f"{c['mean_correction_distance_mm']:.2f} mm, {c['correction_timeouts']} timeouts, "
+                    f"{c.get('correction_settled', 0)} settled",
                 )
             )
     if "update_hz_max" in s:
@@ -117,6 +119,11 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
                     f"--{flag.replace('_', '-')} must be a positive number, got {v}"
                 )
             extra[key] = v
+    settle = getattr(a, "settle", None)
+    if settle is not None:
+        if not (math.isfinite(settle) and settle >= 0):
+            raise cc.UsageError(f"--settle must be a number >= 0 (0: off), got {settle}")
+        extra["settle_s"] = settle
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":
@@ -302,11 +309,17 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--servo-radius", type=float, default=None, metavar="MM",
         help="the correction never commands farther than this from the approach point "
-        "(default 10)",
+        f"(default {ServoConfig.radius_mm:g})",
     )  # fmt: skip
     p.add_argument(
         "--time-limit", type=float, default=None, metavar="S",
-        help="a correction without a termination vote by then ends as a timeout (default 8)",
+        help="a correction without a termination vote by then ends as a timeout "
+        f"(default {ServoConfig.time_limit_s:g})",
+    )  # fmt: skip
+    p.add_argument(
+        "--settle", type=float, default=None, metavar="S",
+        help="a correction whose moves stay within ServoConfig.settle_mm for this long ends as "
+        f"settled and completes from there (default {ServoConfig.settle_s:g}; 0: off)",
     )  # fmt: skip
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
     p.add_argument(

@@ -322,7 +322,8 @@ def tip_error_stats(probes: list[dict]) -> dict:
 
 
 def correction_stats(trials: list[TrialResult]) -> dict:
-    """Per subtask: mean corrective updates, time, distance and number of timeouts."""
+    """Per subtask: mean corrective updates, time, distance, and how many corrections ran to the
+    time limit (``timeout``) or ended converged without a vote (``settled``)."""
     out: dict = {}
     cycles = [
         s.correction["cycle_p50_ms"]
@@ -350,6 +351,7 @@ def correction_stats(trials: list[TrialResult]) -> dict:
             "mean_correction_time_s": float(np.mean([c["time_s"] for c in cs])),
             "mean_correction_distance_mm": float(np.mean([c["distance_mm"] for c in cs])),
             "correction_timeouts": int(sum(c["status"] == "timeout" for c in cs)),
+            "correction_settled": int(sum(c["status"] == "settled" for c in cs)),
         }
     return out
 

@@ -18,6 +18,10 @@ Safety (all counted in the result, all on purpose testable):
 - each step is at most ``max_step_mm`` long;
 - after ``time_limit_s`` without termination the correction ends as ``timeout`` (a recorded
   failure, never an endless loop);
+- a correction (of a subtask in ``settle_subtasks``: places by default) that keeps commanding
+  moves but whose setpoints over the last ``settle_s`` all lie within ``settle_mm`` of their
+  mean has converged without a vote: it ends as ``settled`` (recorded like a timeout, and
+  completed from there like one) instead of dithering in place until the time limit;
 - a NaN/Inf policy output, a stale frame (repeated or older ``seq``, or older than
   ``max_frame_age_s``) or a missing frame (``read`` raised or returned None) makes the robot hold
   for that tick; ``max_consecutive_faults`` such ticks in a row end the correction as ``fault``;
@@ -40,6 +44,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
@@ -56,7 +61,7 @@ log = logging.getLogger(__name__)
 #: (rgb uint8 (H, W, 3), center_px (2,) = (u, v)) -> crop uint8 (S, S, 3)
 PreprocessFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
-OUTCOMES = ("terminated", "timeout", "aborted", "fault", "uncertain")
+OUTCOMES = ("terminated", "timeout", "settled", "aborted", "fault", "uncertain")
 ON_UNCERTAIN = ("hold", "report", "ignore")
 FAULT_KINDS = ("missing_frame", "stale_frame", "invalid_output")
 
@@ -75,8 +80,10 @@ class ServoConfig:
     step_mm: float | None = None  # lambda, length of one corrective step (None: metadata, 1 mm)
     normalize_step: bool = True  # True: step = step_mm * unit(mean action); False: mean action
     max_step_mm: float = 1.5  # hard clip on one step's length
-    radius_mm: float = 10.0  # never command farther than this from the approach point
-    time_limit_s: float = 8.0  # no termination by then -> outcome "timeout"
+    # Limits of one correction. 14 mm / 12 s: an instrument with real-size errors at twice the
+    # shipped magnitudes leaves its worst approaches 10-13 mm from the goal (docs/WORLD.md).
+    radius_mm: float = 14.0  # never command farther than this from the approach point
+    time_limit_s: float = 12.0  # no termination by then -> outcome "timeout"
     max_frame_age_s: float = 0.25  # frames older than this (on the loop's clock) are stale
     max_consecutive_faults: int = 10  # this many hold ticks in a row -> outcome "fault"
     speed_mm_s: float | None = None  # move speed (None: pace * step_mm * rate_hz)
@@ -96,12 +103,33 @@ class ServoConfig:
     # rule: the first vote ends it). On a vote not yet confirmed the tool holds still, so the
     # next frame looks at the same pose; a tick without a vote resets the count.
     confirm_ticks: int = 1
+    # A correction of a subtask in settle_subtasks that keeps moving but whose setpoints over the
+    # last settle_s all lie within settle_mm of their mean ends as "settled": it has converged
+    # without a vote (a straight move at the default 4 mm/s strays 6 mm from its 3 s window's
+    # mean; a place hovering at its peg, 1-2 mm). Places only by default: a drop seats from
+    # within 2.95 mm of the peg, while a pick that hovers far from its block may still find it
+    # (docs/WORLD.md). settle_s = 0 turns it off (the paper's loop: vote or time limit).
+    settle_s: float = 3.0
+    settle_mm: float = 2.0
+    settle_subtasks: tuple[str, ...] = ("place",)
 
     def __post_init__(self) -> None:
         for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s", "pace"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ServoConfig.{name} must be a positive number, got {v!r}")
+        for name, v in (("settle_s", self.settle_s), ("settle_mm", self.settle_mm)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"ServoConfig.{name} must be a number >= 0, got {v!r}")
+        if self.settle_s > 0 and self.settle_mm <= 0:
+            raise ValueError("ServoConfig.settle_mm must be positive when settle_s is on")
+        if isinstance(self.settle_subtasks, str) or not all(
+            isinstance(k, str) for k in self.settle_subtasks
+        ):
+            raise ValueError(
+                "ServoConfig.settle_subtasks must be a sequence of subtask names, "
+                f"got {self.settle_subtasks!r}"
+            )
         for name in ("rate_hz", "step_mm", "speed_mm_s"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -289,10 +317,14 @@ class _Correction:
         self.start = robot.commanded_pose()
         self.approach = self.start.xy()
         self._last_xy = self.approach.copy()  # commanded pose when the path was last measured
+        # (t, x, y): the commanded pose at each recent move, before the move (the setpoint the
+        # tool is at, not the step's target one lambda ahead of it)
+        self._moves: deque[tuple[float, float, float]] = deque()
+        self.t_start = 0.0
 
     def run(self) -> CorrectionResult:
         cfg = self.cfg
-        t_start = self.clock.now()
+        t_start = self.t_start = self.clock.now()
         log.info(
             "correction %s: start (%.2f, %.2f) mm, crop centre (%.1f, %.1f) px, %.1f Hz, "
             "step %.2f mm, radius %.1f mm, limit %.1f s",
@@ -408,7 +440,34 @@ class _Correction:
             return "aborted"
         with self.timer.section("command"):
             self._command(out, now, frame.seq)
+        if self._settled(now):
+            log.info(
+                "correction %s settled: within %.1f mm for %.1f s without a termination vote",
+                self.subtask,
+                self.cfg.settle_mm,
+                self.cfg.settle_s,
+            )
+            self._record(Tick(now, "settled", frame.seq, out.votes, _pair(out.mean_action)))
+            return "settled"
         return None
+
+    def _settled(self, now: float) -> bool:
+        """True once the moves of the last ``settle_s`` stay within ``settle_mm`` of their mean
+        (at least half the window's ticks were moves: holds and faults do not count as settling).
+        """
+        cfg = self.cfg
+        if cfg.settle_s <= 0 or self.subtask not in cfg.settle_subtasks:
+            return False
+        moves = self._moves
+        while moves and moves[0][0] < now - cfg.settle_s - 1e-9:
+            moves.popleft()
+        if (
+            now - self.t_start < cfg.settle_s - 1e-9
+            or len(moves) < 0.5 * cfg.settle_s * self.rate_hz
+        ):
+            return False
+        xy = np.array([(x, y) for _, x, y in moves])
+        return float(np.max(np.linalg.norm(xy - xy.mean(axis=0), axis=1))) <= cfg.settle_mm
 
     def _uncertain(self, out: EnsembleOutput) -> bool:
         """Count the query's safety signal; True when it is flagged (and not ignored)."""
@@ -474,6 +533,7 @@ class _Correction:
             Pose(float(target[0]), float(target[1]), base.roll), speed=self.speed
         )
         self.updates += 1
+        self._moves.append((now, float(base.x), float(base.y)))  # where the tool was sent from
         self._record(Tick(now, "move", seq, out.votes, _pair(action), (applied.x, applied.y)))
 
     def _travel(self, pose: Pose) -> None:

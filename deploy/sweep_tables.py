@@ -73,6 +73,7 @@ def cell_row(c: CellResult) -> dict[str, Any]:
             f"{kind}_mean_correction_s": k.get("mean_correction_time_s"),
             f"{kind}_mean_correction_mm": k.get("mean_correction_distance_mm"),
             f"{kind}_correction_timeouts": k.get("correction_timeouts"),
+            f"{kind}_correction_settled": k.get("correction_settled"),
         }
     row |= {"sim_time_s": s["sim_time_s"], "wall_time_s": s["wall_time_s"], "ran": c.ran}
     return row

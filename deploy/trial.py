@@ -101,13 +101,14 @@ class TrialResult:
 
 #: Correction outcomes after which the completion runs; after any other ("fault", "aborted",
 #: "uncertain", or one this runner does not know) the robot holds (fail safe).
-COMPLETES_AFTER = ("terminated", "timeout")
+COMPLETES_AFTER = ("terminated", "timeout", "settled")
 
 
 def _unsafe(corr: dict | None) -> bool:
     """A correction that faulted (NaN outputs, no frames), was aborted, or held on the model's
     safety signal (``uncertain``): no completion. Any status this runner does not know is unsafe
-    too. A ``timeout`` still completes from where the tool is, as the coarse policy would."""
+    too. A ``timeout`` or ``settled`` still completes from where the tool is, as the coarse policy
+    would."""
     if corr is None:
         return False
     return corr.get("status") not in COMPLETES_AFTER

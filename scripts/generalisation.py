@@ -22,14 +22,25 @@ from pathlib import Path
 from tqdm import tqdm
 
 from deploy.eval import EvalConfig, evaluate
+from deploy.servo import ServoConfig
 from sim2d.distribution import load_distribution, write_draws
 from sim2d.profile import load_profile
 
 
 def servo_overrides(args: argparse.Namespace) -> dict:
     """The servo limits given on the command line (the servo's defaults otherwise)."""
-    pairs = (("radius_mm", args.servo_radius), ("time_limit_s", args.time_limit))
+    pairs = (
+        ("radius_mm", args.servo_radius),
+        ("time_limit_s", args.time_limit),
+        ("settle_s", args.settle),
+    )
     return {k: v for k, v in pairs if v is not None}
+
+
+def servo_settings(args: argparse.Namespace) -> dict:
+    """The servo limits this run used: the defaults with the command line's overrides."""
+    base = {k: getattr(ServoConfig, k) for k in ("radius_mm", "time_limit_s", "settle_s")}
+    return base | servo_overrides(args)
 
 
 def run(args: argparse.Namespace) -> list[dict]:
@@ -63,6 +74,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                         "updates": s[kind]["mean_updates"],
                         "distance_mm": s[kind]["mean_correction_distance_mm"],
                         "timeouts": s[kind]["correction_timeouts"],
+                        "settled": s[kind].get("correction_settled", 0),
                     }
             if policy == "ivs" and "uncertainty" in s:
                 row[policy]["uncertainty"] = s["uncertainty"]["all"]["confusion"]
@@ -92,25 +104,24 @@ def table(rows: list[dict], args: argparse.Namespace) -> str:
         "",
         f"Model: `{args.model}`. IVS at or above 97 % on {ok} of {len(rows)} instruments.",
         "",
-        "Servo: "
-        + (", ".join(f"{k} {v:g}" for k, v in servo_overrides(args).items()) or "its defaults")
-        + ".",
+        "Servo: " + ", ".join(f"{k} {v:g}" for k, v in servo_settings(args).items()) + ".",
         "",
         signal_line(rows),
         "",
         "| instrument | drawn as | UNCAL tip error mean / p95 mm | UNCAL transfer | IVS transfer "
-        "| IVS updates pick / place | IVS timeouts pick / place |",
-        "|---|---|---|---|---|---|---|",
+        "| IVS updates pick / place | IVS timeouts pick / place | IVS settled pick / place |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: r["uncal"]["tip_error_mm"]):
         u, v = r["uncal"], r["ivs"]
         upd = " / ".join(f"{v[k]['updates']:.1f}" if k in v else "-" for k in ("pick", "place"))
         tmo = " / ".join(str(v[k]["timeouts"]) if k in v else "-" for k in ("pick", "place"))
+        stl = " / ".join(str(v[k].get("settled", 0)) if k in v else "-" for k in ("pick", "place"))
         lines.append(
             f"| {r['instrument']} | {r['drawn_as']} | "
             f"{u['tip_error_mm']:.2f} / {u['tip_error_p95_mm']:.2f} | "
             f"{100 * u['transfer']:.1f} % ({u['transfers']}) | "
-            f"{100 * v['transfer']:.1f} % ({v['transfers']}) | {upd} | {tmo} |"
+            f"{100 * v['transfer']:.1f} % ({v['transfers']}) | {upd} | {tmo} | {stl} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -149,6 +160,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("out/generalisation"), help="output folder")
     ap.add_argument("--servo-radius", type=float, default=None, help="servo radius (mm)")
     ap.add_argument("--time-limit", type=float, default=None, help="correction time limit (s)")
+    ap.add_argument("--settle", type=float, default=None, help="servo settle window (s, 0: off)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)

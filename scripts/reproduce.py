@@ -316,7 +316,8 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
         "",
         "## Table 4 — efficiency of the corrections (IVS_A, per instrument and mean)",
         "",
-        "| instrument | pick updates | pick s | pick mm | place updates | place s | place mm | timeouts |",
+        "| instrument | pick updates | pick s | pick mm | place updates | place s | place mm "
+        "| timeouts / settled |",
         "|---|---|---|---|---|---|---|---|",
     ]
     means = {"pick": [], "place": []}
@@ -333,7 +334,10 @@ def write_report(out: Path, res: dict, trials: int, cal_reports: dict, elapsed: 
             means[k].append(
                 (c["mean_updates"], c["mean_correction_time_s"], c["mean_correction_distance_mm"])
             )
-        row.append(str(s["pick"]["correction_timeouts"] + s["place"]["correction_timeouts"]))
+        row.append(
+            f"{s['pick']['correction_timeouts'] + s['place']['correction_timeouts']} / "
+            f"{_settled(s['pick']) + _settled(s['place'])}"
+        )
         L.append("| " + " | ".join(row) + " |")
     m = {k: np.mean(v, axis=0) for k, v in means.items()}
     L.append(
@@ -475,7 +479,11 @@ def differences(res: dict) -> str:
     pick_mm = np.mean([s["pick"]["mean_correction_distance_mm"] for s in ivs])
     place_upd = np.mean([s["place"]["mean_updates"] for s in ivs])
     place_mm = np.mean([s["place"]["mean_correction_distance_mm"] for s in ivs])
-    tout = [s["place"]["correction_timeouts"] / max(1, s["place"]["corrections"]) for s in ivs]
+    tout = [
+        (s["place"]["correction_timeouts"] + _settled(s["place"]))
+        / max(1, s["place"]["corrections"])
+        for s in ivs
+    ]
     efficiency_line = efficiency_difference(pick_upd, pick_mm, place_upd, place_mm, tout)
     hz8 = res.get(("k8", "A"), {}).get("update_hz_max")
     if flagged:
@@ -529,12 +537,18 @@ def efficiency_difference(
     ]
     if max(tout) > 0:
         lines.append(
-            f"  {100 * min(tout):.0f}–{100 * max(tout):.0f} % of place corrections do not "
-            f"converge and run to the servo's {servo.time_limit_s:g} s limit (`timeouts`); they "
-            "pull the mean up, and "
+            f"  {100 * min(tout):.0f}–{100 * max(tout):.0f} % of place corrections end without a "
+            f"vote: they settle (the tool hovering within {servo.settle_mm:g} mm for "
+            f"{servo.settle_s:g} s) or run to the servo's {servo.time_limit_s:g} s limit "
+            "(`timeouts / settled`); they pull the mean up, and "
             "the completion then still runs from where the tool is."
         )
     return "\n".join(lines)
+
+
+def _settled(c: dict) -> int:
+    """Corrections that ended converged without a vote (0 in cells run before the rule)."""
+    return int(c.get("correction_settled") or 0)
 
 
 def plots(out: Path, res: dict) -> None:

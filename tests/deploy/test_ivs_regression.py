@@ -76,5 +76,7 @@ def test_ivs_beats_uncal_on_instrument_b():
     assert ivs["transfer_success_rate"] >= 0.9, ivs
     assert ivs["transfer_success_rate"] >= uncal["transfer_success_rate"] + 0.3
     n = ivs["pick"]["corrections"] + ivs["place"]["corrections"]
-    timeouts = ivs["pick"]["correction_timeouts"] + ivs["place"]["correction_timeouts"]
-    assert timeouts <= 0.15 * n, f"{timeouts} of {n} corrections timed out"
+    unvoted = sum(
+        ivs[k]["correction_timeouts"] + ivs[k]["correction_settled"] for k in ("pick", "place")
+    )
+    assert unvoted <= 0.15 * n, f"{unvoted} of {n} corrections ended without a termination vote"

@@ -538,3 +538,90 @@ def test_eval_confirm_ticks_flag_reaches_the_servo_config(capsys) -> None:
     assert deploy.cli._eval_config(a).extra["confirm_ticks"] == 2
     a = deploy.cli.build_parser().parse_args(base)
     assert "confirm_ticks" not in deploy.cli._eval_config(a).extra  # the servo's default
+
+
+# --- settling: converged without a vote ----------------------------------------------------
+
+
+def dither_policy(amplitude: float = 1.0) -> GoalPolicy:
+    """Never votes; alternates +x / -x (a servo hovering about its goal)."""
+    pol = GoalPolicy(None)  # type: ignore[arg-type]
+    pol.override = lambda i: vote(
+        np.tile([amplitude if i % 2 == 0 else -amplitude, 0.0], (4, 1)), np.zeros(4), 0.7, 3
+    )
+    return pol
+
+
+def test_a_correction_dithering_in_place_ends_settled_and_completes() -> None:
+    from deploy.servo import OUTCOMES
+    from deploy.trial import COMPLETES_AFTER
+
+    clock, robot, cam = setup()
+    res = correct(robot, cam, dither_policy(), clock, "place", settle_s=1.0, settle_mm=1.0)
+    assert res.outcome == "settled" and not res.terminated
+    # the first tick at which a whole 1 s window of moves lies within 1 mm of its mean
+    assert res.time_s == pytest.approx(1.0, abs=0.11)
+    assert res.trace[-1].event == "settled" and robot.holds[-1] == clock.now()
+    assert "settled" in OUTCOMES and "settled" in COMPLETES_AFTER
+    # the same loop with settling off runs to the time limit
+    clock, robot, cam = setup()
+    res = correct(robot, cam, dither_policy(), clock, "place", settle_s=0, time_limit_s=2.0)
+    assert res.outcome == "timeout" and res.time_s == pytest.approx(2.0)
+
+
+def test_a_correction_still_travelling_does_not_settle() -> None:
+    # Steady 1 mm steps at the default pace cover 4 mm/s: 8 mm in a 2 s window, whose ends lie
+    # 4 mm from its mean, farther than settle_mm's 2.
+    clock, robot, cam = setup()
+    res = correct(
+        robot, cam, const_policy((1.0, 0.0)), clock, "place", settle_s=2.0, time_limit_s=3.0
+    )
+    assert res.outcome == "timeout" and res.radius_clips == 0
+    # ... until the radius pins it to the rim: then there is nowhere left to go.
+    clock, robot, cam = setup()
+    rim = {"settle_s": 2.0, "radius_mm": 3.0, "time_limit_s": 5.0}
+    res = correct(robot, cam, const_policy((1.0, 0.0)), clock, "place", **rim)
+    assert res.outcome == "settled" and res.radius_clips > 0
+    assert res.time_s < 3.5  # on the rim after 0.75 s; a 2 s window within 2 mm soon after
+
+
+def test_picks_do_not_settle_unless_asked() -> None:
+    # A pick hovering far from its block may still find it; only places settle by default.
+    clock, robot, cam = setup()
+    res = correct(robot, cam, dither_policy(), clock, "pick", settle_s=1.0, time_limit_s=2.0)
+    assert res.outcome == "timeout"
+    clock, robot, cam = setup()
+    res = correct(
+        robot, cam, dither_policy(), clock, "pick", settle_s=1.0, settle_subtasks=("pick",)
+    )
+    assert res.outcome == "settled"
+    with pytest.raises(ValueError, match="settle_subtasks"):
+        ServoConfig(settle_subtasks="place")
+
+
+def test_holding_is_not_settling() -> None:
+    # A tool that holds (votes waiting for confirmation, stale frames) is not "moving in place":
+    # the window needs at least half its ticks to be moves.
+    clock, robot, cam = setup()
+    pol = const_policy((0.0, 0.0))  # mean action below min_action_mm: commands nothing
+    res = correct(robot, cam, pol, clock, "place", settle_s=1.0, time_limit_s=2.0)
+    assert res.outcome == "timeout" and res.updates == 0
+
+
+@pytest.mark.parametrize("field,bad", [("settle_s", -1.0), ("settle_mm", float("nan"))])
+def test_settle_config_is_checked(field, bad) -> None:
+    with pytest.raises(ValueError, match=field):
+        ServoConfig(**{field: bad})
+    with pytest.raises(ValueError, match="settle_mm"):
+        ServoConfig(settle_s=1.0, settle_mm=0.0)
+    assert ServoConfig(settle_s=0.0, settle_mm=0.0).settle_s == 0.0
+
+
+def test_eval_settle_flag_reaches_the_servo_config(capsys) -> None:
+    import deploy.cli
+
+    assert deploy.cli.main(["eval", "--settle", "-1", "--trials", "1"]) == 2
+    assert "--settle" in capsys.readouterr().err
+    base = ["eval", "--policy", "ivs", "--model", __file__]
+    a = deploy.cli.build_parser().parse_args([*base, "--settle", "0"])
+    assert deploy.cli._eval_config(a).extra["settle_s"] == 0.0
