@@ -318,8 +318,9 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument(
         "--settle", type=float, default=None, metavar="S",
-        help="a correction whose moves stay within ServoConfig.settle_mm for this long ends as "
-        f"settled and completes from there (default {ServoConfig.settle_s:g}; 0: off)",
+        help="a place correction (ServoConfig.settle_subtasks) whose moves stay within "
+        "ServoConfig.settle_mm for this long ends as settled and completes from there "
+        f"(default {ServoConfig.settle_s:g}; 0: off)",
     )  # fmt: skip
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
     p.add_argument(

@@ -320,6 +320,7 @@ class _Correction:
         # (t, x, y): the commanded pose at each recent move, before the move (the setpoint the
         # tool is at, not the step's target one lambda ahead of it)
         self._moves: deque[tuple[float, float, float]] = deque()
+        self._may_settle = cfg.settle_s > 0 and subtask in cfg.settle_subtasks
         self.t_start = 0.0
 
     def run(self) -> CorrectionResult:
@@ -455,9 +456,9 @@ class _Correction:
         """True once the moves of the last ``settle_s`` stay within ``settle_mm`` of their mean
         (at least half the window's ticks were moves: holds and faults do not count as settling).
         """
-        cfg = self.cfg
-        if cfg.settle_s <= 0 or self.subtask not in cfg.settle_subtasks:
+        if not self._may_settle:
             return False
+        cfg = self.cfg
         moves = self._moves
         while moves and moves[0][0] < now - cfg.settle_s - 1e-9:
             moves.popleft()
@@ -533,7 +534,8 @@ class _Correction:
             Pose(float(target[0]), float(target[1]), base.roll), speed=self.speed
         )
         self.updates += 1
-        self._moves.append((now, float(base.x), float(base.y)))  # where the tool was sent from
+        if self._may_settle:  # where the tool was sent from
+            self._moves.append((now, float(base.x), float(base.y)))
         self._record(Tick(now, "move", seq, out.votes, _pair(action), (applied.x, applied.y)))
 
     def _travel(self, pose: Pose) -> None:
