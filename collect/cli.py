@@ -252,6 +252,10 @@ def cmd_sim(a: argparse.Namespace) -> int:
         over["start_radius_mm"] = a.start_radius
     if a.start_spread is not None:
         over["start_spread"] = a.start_spread
+    if a.pick_across is not None:
+        if not (0 <= a.pick_across <= 1):
+            raise cc.UsageError(f"--pick-across {a.pick_across}: expected 0 <= SHARE <= 1")
+        over["pick_across_share"] = a.pick_across
     if over:
         stage = SimStageConfig(**over)
     cfg = SimRecordConfig(
@@ -311,6 +315,12 @@ def _camera_config(a: argparse.Namespace) -> Path | None:
     return Path(path) if path else None
 
 
+def _across_default() -> float:
+    from collect.sim_backend import SimStageConfig
+
+    return SimStageConfig.pick_across_share
+
+
 def _add_sim(sub: Any) -> None:
     s = sub.add_parser("sim", help="the whole protocol on the simulator, scripted supervisor")
     _protocol_args(s, "profile name (A, B, C, ideal) or TOML path (A when not given)")
@@ -324,6 +334,12 @@ def _add_sim(sub: Any) -> None:
         "--start-spread", choices=["area", "radius"], default=None,
         help="starts uniform over the disc (area, the default) or in distance to the goal "
         "(radius: as many near the goal as far out)",
+    )  # fmt: skip
+    s.add_argument(
+        "--pick-across", type=float, default=None, metavar="SHARE",
+        help="share of pick demonstrations that start across the block, on the jaws' axis 6-14 mm "
+        f"in from the grasp point, instead of in the disc (0-1; default: {_across_default():g}; "
+        "0 records disc starts only, docs/WORLD.md)",
     )  # fmt: skip
     cc.add_no_progress(s)
     cc.add_json(s, "the session summary")

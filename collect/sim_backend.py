@@ -45,6 +45,17 @@ class SimStageConfig:
     # development seeds the True variant trained a model no better on A/B/C or on drawn
     # instruments (docs/WORLD.md), so the default keeps the demos the paper describes.
     start_about_encoder_goal: bool = False
+    # Share of pick demonstrations that start across the block instead of in the disc: on the
+    # jaws' opening axis (the wall's inward normal), ``across_depth_mm`` in from the grasp point,
+    # within ``across_spread_mm`` along the wall. An approach error along that axis carries the
+    # fingers over the block to the far side of its hole, a view much like a grasp (a finger in
+    # the hole, one on material) that disc starts reach too rarely: a model trained on discs only
+    # voted "done" there in 9 of 12 development scenes, with a quarter of the picks started
+    # across in 1, and held 18 of 18 large-error development instruments at >= 97 % against 16
+    # (docs/WORLD.md). 0 records disc starts only (the reproduction's paper protocol).
+    pick_across_share: float = 0.25
+    across_depth_mm: tuple[float, float] = (6.0, 14.0)
+    across_spread_mm: float = 2.0
     approach_mm: float = 8.0  # length of the approach move that ends at the start
     approach_speed_mm_s: float = 15.0
     settle_s: float = 0.2  # wait after the approach before recording
@@ -56,6 +67,16 @@ class SimStageConfig:
         if self.start_spread not in ("area", "radius"):
             raise ValueError(
                 f"SimStageConfig.start_spread must be 'area' or 'radius', got {self.start_spread!r}"
+            )
+        if not (math.isfinite(self.pick_across_share) and 0 <= self.pick_across_share <= 1):
+            raise ValueError(
+                f"SimStageConfig.pick_across_share must be in [0, 1], got {self.pick_across_share!r}"
+            )
+        lo, hi = self.across_depth_mm
+        if not (0 <= lo <= hi and math.isfinite(hi)) or not self.across_spread_mm >= 0:
+            raise ValueError(
+                "SimStageConfig.across_depth_mm must be 0 <= lo <= hi and across_spread_mm >= 0, "
+                f"got {self.across_depth_mm!r}, {self.across_spread_mm!r}"
             )
         if not (math.isfinite(self.start_radius_mm) and self.start_radius_mm > 0):
             raise ValueError(
@@ -70,6 +91,16 @@ def start_offset(rng: np.random.Generator, cfg: SimStageConfig) -> np.ndarray:
     r = cfg.start_radius_mm * (u if cfg.start_spread == "radius" else math.sqrt(u))
     a = rng.uniform(0, 2 * math.pi)
     return r * np.array([math.cos(a), math.sin(a)])
+
+
+def across_offset(rng: np.random.Generator, normal: float, cfg: SimStageConfig) -> np.ndarray:
+    """A start relative to a pick's goal (mm) across the block: ``across_depth_mm`` in along the
+    inward normal of the wall (outward normal angle ``normal``), up to ``across_spread_mm`` along
+    the wall either way."""
+    depth = rng.uniform(*cfg.across_depth_mm)
+    along = rng.uniform(-cfg.across_spread_mm, cfg.across_spread_mm)
+    n = np.array([math.cos(normal), math.sin(normal)])
+    return -depth * n + along * np.array([-n[1], n[0]])
 
 
 @dataclass
@@ -176,7 +207,15 @@ class SimBackend:
             if cfg.start_about_encoder_goal
             else self._setpoint_for(goal - offset, roll)
         )
-        start = goal_cmd + start_offset(rng, cfg)
+        # The coin is drawn only when the share is on, so share 0 stages what it always did.
+        if (
+            trial.subtask == "pick"
+            and cfg.pick_across_share > 0
+            and rng.uniform() < cfg.pick_across_share
+        ):
+            start = goal_cmd + across_offset(rng, float(g.wall_normals(b.yaw)[wall]), cfg)
+        else:
+            start = goal_cmd + start_offset(rng, cfg)
         b_ang = rng.uniform(0, 2 * math.pi)
         pre = start - cfg.approach_mm * np.array([math.cos(b_ang), math.sin(b_ang)])
         w.stage.teleport_tool(_pose(w, pre, roll), down=False, jaw_open=trial.subtask == "pick")

@@ -3,8 +3,9 @@
     python scripts/reproduce.py --out out/reproduce [--trials 50]
 
 1. collect instrument A's 360 demonstrations (scripted supervisor) with the paper's protocol:
-   each starts within 5 mm of its goal (``ivs-collect sim``'s default is 12 mm, the setting that
-   generalises to instruments nobody tuned on, docs/WORLD.md; the reproduction keeps the paper's);
+   each starts within 5 mm of its goal, in a disc (``ivs-collect sim``'s default is 12 mm with a
+   quarter of the picks started across the block, the setting that generalises to instruments
+   nobody tuned on, docs/WORLD.md; the reproduction keeps the paper's);
 2. train and export the ensemble: k = 8 (the ablation uses its first 1, 2, 4, 8 members) and a
    separately trained k = 4 model (the IVS rows);
 3. record calibration motion (1800 samples, the sim's ground truth as fiducials) and fit CAL for
@@ -89,6 +90,8 @@ def collect_demos(out: Path, reps: int = 15) -> Path:
             str(DEMO_SEED),
             "--start-radius",
             str(PAPER_START_RADIUS_MM),
+            "--pick-across",
+            "0",
         )
     return store
 

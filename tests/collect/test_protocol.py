@@ -164,3 +164,47 @@ def test_start_offsets_spread_over_area_or_distance() -> None:
         assert d.max() <= 12.0 and abs(np.median(d) - median) < 0.3, spread
     with pytest.raises(ValueError, match="start_spread"):
         SimStageConfig(start_spread="ring")
+
+
+def _staged_picks(share: float | None, n: int = 8) -> list[tuple[float, float]]:
+    """Stage ``n`` pick trials; each one's true tip when recording starts, in its grasp point's
+    wall frame (outward normal, along the wall; mm)."""
+    from collect.protocol import Trial
+    from collect.sim_backend import SimBackend, SimStageConfig
+    from sim2d.geometry import grasp_error, grasp_points
+
+    stage = SimStageConfig() if share is None else SimStageConfig(pick_across_share=share)
+    backend = SimBackend(sim2d.PegWorld("A", seed=0), stage)
+    out = []
+    for rep in range(n):
+        scene = backend.stage(Trial("pick", 3, rep, 0, trial_seed(5, "pick", 3, rep, 0)))
+        b = backend.world.judge.block(scene.truth.block_id)
+        wall = int(np.argmin(np.abs(grasp_points(b.x, b.y, b.yaw)[1])))
+        tip = backend.world.judge.tip_pose().xy()
+        out.append(grasp_error(tip, np.array([b.x, b.y]), b.yaw, wall))
+    return out
+
+
+# The first eight pick starts of peg 3 (base seed 5) as the stage drew them before the across
+# share existed, in the grasp point's wall frame: share 0 must stage exactly these (the
+# reproduction's paper protocol records with it).
+DISC_STARTS = [(-8.224, 1.9841), (5.9923, 2.2428), (-4.7797, 9.7123), (5.7548, -7.9178),
+               (-7.3407, -3.7225), (3.7207, 0.604), (1.4039, -0.8309), (4.729, 6.7764)]  # fmt: skip
+
+
+def test_pick_across_share() -> None:
+    from collect.sim_backend import SimStageConfig
+
+    assert np.allclose(_staged_picks(0.0), DISC_STARTS, atol=1e-3)
+
+    # share 1 puts every start across the block, on the jaws' axis 6-14 mm in, within 2 mm along
+    # the wall (the approach move through A's cable ends within a millimetre of the start)
+    def across(dn: float, dt: float) -> bool:
+        return -15.0 <= dn <= -5.0 and abs(dt) <= 3.0
+
+    assert sum(across(*x) for x in DISC_STARTS) == 1  # a disc start lands there now and then
+    assert all(across(*x) for x in _staged_picks(1.0))
+    with pytest.raises(ValueError, match="pick_across_share"):
+        SimStageConfig(pick_across_share=1.5)
+    with pytest.raises(ValueError, match="across_depth_mm"):
+        SimStageConfig(across_depth_mm=(8.0, 4.0))
