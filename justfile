@@ -4,7 +4,8 @@ set shell := ["bash", "-euo", "pipefail", "-c"]
 
 py := ".venv/bin/python"
 bin := ".venv/bin"
-# The validated pipeline: demos (seed 100, starting within 12 mm of the goal) -> k = 4 fit (seed 4) ->
+# The validated pipeline: demos (seed 100, starting within 12 mm of the goal, a quarter of the picks
+# across the block) -> k = 4 fit (seed 4) ->
 # export (its defaults: the paper's omega 0.7, kappa 3). `just reproduce` trains its k = 4 model the same way
 # but on demos with the paper's 5 mm start radius (docs/WORLD.md says why the two differ).
 store := "data/demos_A"
@@ -60,6 +61,11 @@ eval-uncal instrument="A" *args:
 eval-ivs instrument="A" *args:
     @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first (about 12 min), or copy out/reproduce/ivs_A_k4.onnx there" >&2; exit 1; }
     {{bin}}/ivs-deploy eval --policy ivs --model {{model}} --instrument {{instrument}} --trials 30 --seed 60000 --json out/ivs_{{instrument}}.json --plot out/ivs_{{instrument}}.png {{args}}
+
+# Where the model votes "done" on a pick, over tool positions about the grasp point (PNG + JSON).
+termination-map *args:
+    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first" >&2; exit 1; }
+    {{py}} scripts/termination_map.py --model {{model}} {{args}}
 
 # Re-run one IVS trial and render it (seed as in eval's per-trial rows).
 replay seed="60000" *args:
