@@ -5,8 +5,9 @@ under a simulator-only name).
 Scene (the paper's protocol, docs/CONTRACTS.md): the target peg, and for a pick its block; 2 to 5 of the other pegs of
 the same group carry blocks at random non-overlapping yaws; for a place the block is in the jaws
 with a small grasp error. The tool (at travel height, jaws across the wall it grasps or holds)
-is put at a random start within ``start_radius_mm`` of the goal by a short approach move, so the
-cable has the history of a real approach (lag along the motion), not the rest state of a teleport.
+is put at a random start within ``start_radius_mm`` of the goal (for a share of the picks, across
+the block on the jaws' axis instead) by a short approach move, so the cable has the history of a
+real approach (lag along the motion), not the rest state of a teleport.
 """
 
 from __future__ import annotations
@@ -72,7 +73,12 @@ class SimStageConfig:
             raise ValueError(
                 f"SimStageConfig.pick_across_share must be in [0, 1], got {self.pick_across_share!r}"
             )
-        lo, hi = self.across_depth_mm
+        depth = tuple(self.across_depth_mm)
+        if len(depth) != 2:
+            raise ValueError(
+                f"SimStageConfig.across_depth_mm must be (lo, hi), got {self.across_depth_mm!r}"
+            )
+        lo, hi = depth
         if not (0 <= lo <= hi and math.isfinite(hi)) or not self.across_spread_mm >= 0:
             raise ValueError(
                 "SimStageConfig.across_depth_mm must be 0 <= lo <= hi and across_spread_mm >= 0, "

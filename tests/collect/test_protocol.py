@@ -208,3 +208,5 @@ def test_pick_across_share() -> None:
         SimStageConfig(pick_across_share=1.5)
     with pytest.raises(ValueError, match="across_depth_mm"):
         SimStageConfig(across_depth_mm=(8.0, 4.0))
+    with pytest.raises(ValueError, match="across_depth_mm"):
+        SimStageConfig(across_depth_mm=(8.0,))
