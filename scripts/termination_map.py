@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from deploy.coarse import CoarseConfig, plan_pick
 from deploy.onnx_policy import OnnxEnsemble
-from deploy.plots import pyplot
+from deploy.plots import _save, pyplot
 from deploy.servo import preprocess_from_policy
 from sim2d import PegWorld, Pose
 from sim2d import geometry as g
@@ -37,8 +38,9 @@ SETTLE_S = 0.25  # rest after each set-down, so the frame is of a still tool
 
 def scene_map(
     policy: OnnxEnsemble, preprocess, seed: int, grid: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(votes, would-grasp) over ``grid`` x ``grid`` offsets (normal, along) for one scene."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(votes, terminates, would-grasp) over ``grid`` x ``grid`` offsets (normal, along) for one
+    scene."""
     w = PegWorld("ideal", seed=seed, render=True)
     rng = np.random.default_rng([seed, 3])
     peg = int(rng.integers(len(g.PEGS_MM)))
@@ -47,25 +49,23 @@ def scene_map(
     pegs = sorted([peg, *others])
     w.reset(seed=seed, blocks={q: float(rng.uniform(0, 2 * math.pi / 3)) for q in pegs})
     b = w.judge.block(pegs.index(peg))
-    pts, rolls = g.grasp_points(b.x, b.y, b.yaw)
-    wall = int(np.argmin(np.abs(rolls)))
-    a = g.wall_normals(b.yaw)[wall]
-    n, t = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    plan = plan_pick(b.block_id, b.x, b.y, b.yaw, CoarseConfig().preferred_roll)  # deploy's plan
+    n = plan.offset_xy / np.linalg.norm(plan.offset_xy)  # the grasped wall's outward normal
+    t = np.array([-n[1], n[0]])
     center = w.camera.world_to_pixel(np.asarray(g.PEGS_MM[peg], dtype=float))
     votes = np.zeros((len(grid), len(grid)))
-    grasp = np.zeros_like(votes, dtype=bool)
+    term = np.zeros_like(votes, dtype=bool)
+    grasp = np.zeros_like(term)
     for i, dn in enumerate(grid):
         for j, dt in enumerate(grid):
-            p = pts[wall] + dn * n + dt * t
-            w.stage.teleport_tool(Pose(float(p[0]), float(p[1]), float(rolls[wall])))
+            p = plan.grasp_xy + dn * n + dt * t
+            w.stage.teleport_tool(Pose(float(p[0]), float(p[1]), plan.roll))
             w.clock.sleep_until(w.t + SETTLE_S)
             out = policy.query(preprocess(w.camera.read().rgb, center), "pick")
-            votes[i, j] = out.votes
+            votes[i, j], term[i, j] = out.votes, out.terminate
             tip = w.judge.tip_pose().xy()
-            grasp[i, j] = (
-                g.pick_ok(tip, float(rolls[wall]), np.array([b.x, b.y]), b.yaw) is not None
-            )
-    return votes, grasp
+            grasp[i, j] = g.pick_ok(tip, plan.roll, np.array([b.x, b.y]), b.yaw) is not None
+    return votes, term, grasp
 
 
 def plot(share: np.ndarray, grasp: np.ndarray, false_share: np.ndarray, grid, title, path) -> None:
@@ -82,10 +82,7 @@ def plot(share: np.ndarray, grasp: np.ndarray, false_share: np.ndarray, grid, ti
     ax.set_title(title, fontsize=9)
     ax.legend(loc="upper right", fontsize=7)
     fig.colorbar(im, ax=ax, label="share of scenes that vote done")
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def main() -> None:
@@ -106,9 +103,7 @@ def main() -> None:
         scene_map(policy, pre, a.seed + k, grid)
         for k in tqdm(range(a.scenes), desc="scenes", unit="scene", disable=a.no_progress)
     ]
-    votes = np.stack([m[0] for m in maps])
-    grasp = np.stack([m[1] for m in maps])
-    term = votes >= policy.kappa
+    votes, term, grasp = (np.stack(m) for m in zip(*maps, strict=True))
     false = term & ~grasp
     cells = [
         {"scene": a.seed + int(s), "normal_mm": float(grid[i]), "along_mm": float(grid[j]),
