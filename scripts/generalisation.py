@@ -2,6 +2,7 @@
 
     python scripts/generalisation.py --model data/ivs_A_k4.onnx [--distribution shipped_1to2x]
         [--n 20] [--draw-seed 61000] [--trials 10] [--seed 62000] [--out out/generalisation]
+        [--hardest-of N --screen-trials 3 --screen-seed 25000]
 
 Draws ``n`` instruments (``sim2d.distribution``; draw i of a seed is fixed, so the table names
 each instrument by seed and index and anyone can draw it again), runs UNCAL and IVS on each for
@@ -11,6 +12,12 @@ UNCAL tip error after approach). When the model carries the safety signal, the t
 its precision and recall at predicting a failed pick or place (``--on-uncertain report``: the
 servo runs as usual and only records the flag). Draw and trial seeds here are reporting seeds:
 tune on others.
+
+``--hardest-of N`` builds a hard development set instead of a plain draw: it draws ``N``
+instruments, measures each one's UNCAL tip error over ``--screen-trials`` trials from
+``--screen-seed``, and keeps the ``n`` with the largest mean (ties by draw index), so a set of
+the instruments with the largest errors can be drawn again from three numbers
+(docs/WORLD.md uses ``--draw-seed 7 --hardest-of 80 --n 12``).
 """
 
 from __future__ import annotations
@@ -43,9 +50,26 @@ def servo_settings(args: argparse.Namespace) -> dict:
     return base | servo_overrides(args)
 
 
+def hardest(paths: list[Path], n: int, trials: int, seed: int, progress: bool = True) -> list[Path]:
+    """The ``n`` of ``paths`` with the largest UNCAL tip error after approach (mean over
+    ``trials`` trials from ``seed``), in draw order."""
+    errors = []
+    for path in tqdm(paths, desc="screening", unit="inst", disable=not progress):
+        cfg = EvalConfig(policy="uncal", instrument=str(path), trials=trials, seed=seed)
+        s, _ = evaluate(cfg, progress=False)
+        errors.append(s["tip_error"]["all"]["mean_mm"])
+    order = sorted(range(len(paths)), key=lambda i: (-errors[i], i))[:n]
+    return [paths[i] for i in sorted(order)]
+
+
 def run(args: argparse.Namespace) -> list[dict]:
     dist = load_distribution(args.distribution)
-    paths = write_draws(dist, args.draw_seed, args.n, args.out / "instruments")
+    drawn = max(args.n, args.hardest_of or 0)
+    paths = write_draws(dist, args.draw_seed, drawn, args.out / "instruments")
+    if args.hardest_of:
+        paths = hardest(
+            paths, args.n, args.screen_trials, args.screen_seed, progress=not args.no_progress
+        )
     rows = []
     for path in tqdm(paths, desc="instruments", unit="inst", disable=args.no_progress):
         drawn_as = load_profile(path).description.partition(": ")[2] or "-"
@@ -98,9 +122,15 @@ def signal_line(rows: list[dict]) -> str:
 
 def table(rows: list[dict], args: argparse.Namespace) -> str:
     ok = sum(r["ivs"]["transfer"] >= 0.97 for r in rows)
+    picked = (
+        f", the {args.n} with the largest UNCAL tip error of {args.hardest_of} "
+        f"({args.screen_trials} trials each from seed {args.screen_seed})"
+        if args.hardest_of
+        else ""
+    )
     lines = [
         f"# IVS on {len(rows)} instruments drawn from `{args.distribution}` "
-        f"(draw seed {args.draw_seed}), {args.trials} trials each from seed {args.seed}",
+        f"(draw seed {args.draw_seed}{picked}), {args.trials} trials each from seed {args.seed}",
         "",
         f"Model: `{args.model}`. IVS at or above 97 % on {ok} of {len(rows)} instruments.",
         "",
@@ -161,8 +191,18 @@ def main() -> None:
     ap.add_argument("--servo-radius", type=float, default=None, help="servo radius (mm)")
     ap.add_argument("--time-limit", type=float, default=None, help="correction time limit (s)")
     ap.add_argument("--settle", type=float, default=None, help="servo settle window (s, 0: off)")
+    ap.add_argument(
+        "--hardest-of", type=int, default=None, metavar="N",
+        help="draw N instruments and keep the n with the largest UNCAL tip error",
+    )  # fmt: skip
+    ap.add_argument("--screen-trials", type=int, default=3, help="UNCAL trials per screened draw")
+    ap.add_argument("--screen-seed", type=int, default=25000, help="first screening trial seed")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args()
+    if args.hardest_of is not None and not args.n <= args.hardest_of:
+        ap.error(f"--hardest-of {args.hardest_of}: must be at least --n {args.n}")
+    if args.n < 1 or args.trials < 1 or args.screen_trials < 1:
+        ap.error("--n, --trials and --screen-trials must be at least 1")
     args.out.mkdir(parents=True, exist_ok=True)
     rows = run(args)
     text = table(rows, args)
