@@ -36,9 +36,14 @@ def test_hardest_keeps_largest_mean_tip_error_in_draw_order(monkeypatch) -> None
     monkeypatch.setattr(mod, "evaluate", fake_evaluate)
     paths = [Path(f"/x/{k}.toml") for k in errors]
     kept = mod.hardest(paths, 3, trials=2, seed=123, progress=False)
-    # d4 (9.0) and both 7.5s; the tie is broken by draw index, the result is in draw order
+    # d4 (9.0) and both 7.5s, returned in draw order
     assert [p.stem for p in kept] == ["d1", "d3", "d4"]
     assert seen == [("uncal", str(p), 2, 123) for p in paths]
+    # one place for the two 7.5s: the tie goes to the earlier draw
+    assert [p.stem for p in mod.hardest(paths, 2, trials=2, seed=123, progress=False)] == [
+        "d1",
+        "d4",
+    ]
     assert [p.stem for p in mod.hardest(paths, 1, trials=1, seed=0, progress=False)] == ["d4"]
 
 
