@@ -124,6 +124,11 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         if not (math.isfinite(settle) and settle >= 0):
             raise cc.UsageError(f"--settle must be a number >= 0 (0: off), got {settle}")
         extra["settle_s"] = settle
+    reapproach = getattr(a, "reapproach", None)
+    if reapproach is not None:
+        if not (math.isfinite(reapproach) and reapproach >= 0):
+            raise cc.UsageError(f"--reapproach must be a number >= 0 (0: off), got {reapproach}")
+        extra["reapproach_mm"] = reapproach
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":
@@ -321,6 +326,12 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
         help="a place correction (ServoConfig.settle_subtasks) whose moves stay within "
         "ServoConfig.settle_mm for this long ends as settled and completes from there "
         f"(default {ServoConfig.settle_s:g}; 0: off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--reapproach", type=float, default=None, metavar="MM",
+        help="before a pick correction, a tool tip seen in the full frame farther than this "
+        "from its setpoint is brought back by a shift of the setpoint (docs/DEPLOY.md, "
+        f"\"Re-approach\"; default {ServoConfig.reapproach_mm:g}; 0: off)",
     )  # fmt: skip
     p.add_argument("--calibration", default=None, help="ONNX calibration model for --policy cal")
     p.add_argument(

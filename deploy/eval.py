@@ -322,8 +322,9 @@ def tip_error_stats(probes: list[dict]) -> dict:
 
 
 def correction_stats(trials: list[TrialResult]) -> dict:
-    """Per subtask: mean corrective updates, time, distance, and how many corrections ran to the
-    time limit (``timeout``) or ended converged without a vote (``settled``)."""
+    """Per subtask: mean corrective updates, time, distance, how many corrections ran to the
+    time limit (``timeout``) or ended converged without a vote (``settled``), and how many began
+    with a re-approach (``reapproached``: the tip seen too far from the setpoint)."""
     out: dict = {}
     cycles = [
         s.correction["cycle_p50_ms"]
@@ -352,6 +353,7 @@ def correction_stats(trials: list[TrialResult]) -> dict:
             "mean_correction_distance_mm": float(np.mean([c["distance_mm"] for c in cs])),
             "correction_timeouts": int(sum(c["status"] == "timeout" for c in cs)),
             "correction_settled": int(sum(c["status"] == "settled" for c in cs)),
+            "reapproached": int(sum(bool(c.get("reapproach_moves")) for c in cs)),
         }
     return out
 

@@ -59,6 +59,9 @@ def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
             "uncertain_count": d["uncertain_count"],
             "max_disagreement": d["max_disagreement"],
             "max_ood": d["max_ood"],
+            "reapproach_moves": d["reapproach_moves"],
+            "reapproach_distance_mm": d["reapproach_distance_mm"],
+            "seen_error_mm": d["seen_error_mm"],
         }
 
     return corrector

@@ -2,6 +2,14 @@
 
 One correction (paper section IV, "correction phase"):
 
+    re-approach (once, before the loop; ``reapproach_mm > 0`` and a subtask in
+              ``reapproach_subtasks``): find the tool's tip in the full frame
+              (deploy/tool_tip.py); while it is farther than ``reapproach_mm`` from the
+              approach point (where the plan wanted it), shift the setpoint by minus that error,
+              ``reapproach_short_mm`` short of it (at most ``reapproach_moves`` shifts, inside
+              the radius disk), so that a tool the approach left outside the ensemble's crop
+              comes back into it. The ensemble's 20 mm crop cannot see a tool 10 mm beyond the
+              wall it should grasp; the loop would walk blind.
     repeat at rate_hz on absolute deadlines of the injected clock:
         capture   frame = camera.read()                       (newest frame)
         preprocess crop = preprocess(frame.rgb, center_px)    (the shared deploy.preprocess)
@@ -36,7 +44,8 @@ Safety (all counted in the result, all on purpose testable):
   ``"ignore"``: not counted.
 
 Corrections are relative to ``robot.commanded_pose()`` (the setpoint; on the dVRK ``setpoint_cp``),
-never to an encoder or camera estimate.
+never to an encoder estimate; the re-approach alone uses a camera estimate of the tip, and only
+to shift the setpoint by what it sees.
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ import math
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -55,6 +64,7 @@ from deploy.clock import WallClock
 from deploy.interfaces import Camera, Clock, Frame, Pose, Robot
 from deploy.onnx_policy import EnsembleOutput
 from deploy.timing import CycleTimer, Rate
+from deploy.tool_tip import ToolTipConfig, locate_tool_tip
 
 log = logging.getLogger(__name__)
 
@@ -112,24 +122,46 @@ class ServoConfig:
     settle_s: float = 3.0
     settle_mm: float = 2.0
     settle_subtasks: tuple[str, ...] = ("place",)
+    # The re-approach before the loop (see the module docstring): shift the setpoint by the tip
+    # error seen in the full frame while it exceeds reapproach_mm (0 turns it off). 6 mm: inside
+    # it the tool is in the crop with room, and on the shipped instruments (mean errors of
+    # 2-3.5 mm) the paper's loop almost always runs unchanged (docs/WORLD.md, "Re-approach").
+    reapproach_mm: float = 6.0
+    reapproach_moves: int = 2  # at most this many shifts
+    reapproach_short_mm: float = 3.0  # each shift stops this far short of the error seen
+    reapproach_speed_mm_s: float = 10.0
+    reapproach_settle_s: float = 0.1  # wait after a shift before the next frame is judged
+    reapproach_subtasks: tuple[str, ...] = ("pick",)
+    tool_tip: ToolTipConfig = ToolTipConfig()
 
     def __post_init__(self) -> None:
         for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s", "pace"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ServoConfig.{name} must be a positive number, got {v!r}")
-        for name, v in (("settle_s", self.settle_s), ("settle_mm", self.settle_mm)):
+        for name in (
+            "settle_s",
+            "settle_mm",
+            "reapproach_mm",
+            "reapproach_short_mm",
+            "reapproach_settle_s",
+        ):
+            v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"ServoConfig.{name} must be a number >= 0, got {v!r}")
         if self.settle_s > 0 and self.settle_mm <= 0:
             raise ValueError("ServoConfig.settle_mm must be positive when settle_s is on")
-        if isinstance(self.settle_subtasks, str) or not all(
-            isinstance(k, str) for k in self.settle_subtasks
-        ):
-            raise ValueError(
-                "ServoConfig.settle_subtasks must be a sequence of subtask names, "
-                f"got {self.settle_subtasks!r}"
-            )
+        for name in ("settle_subtasks", "reapproach_subtasks"):
+            v = getattr(self, name)
+            if isinstance(v, str) or not all(isinstance(k, str) for k in v):
+                raise ValueError(
+                    f"ServoConfig.{name} must be a sequence of subtask names, got {v!r}"
+                )
+        v = self.reapproach_speed_mm_s
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"ServoConfig.reapproach_speed_mm_s must be positive, got {v!r}")
+        if not isinstance(self.tool_tip, ToolTipConfig):
+            raise ValueError(f"ServoConfig.tool_tip must be a ToolTipConfig, got {self.tool_tip!r}")
         for name in ("rate_hz", "step_mm", "speed_mm_s"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -140,19 +172,17 @@ class ServoConfig:
             raise ValueError(
                 f"ServoConfig.on_uncertain must be one of {ON_UNCERTAIN}, got {self.on_uncertain!r}"
             )
-        for name in ("uncertain_ticks", "confirm_ticks"):
+        for name, lo in (("uncertain_ticks", 1), ("confirm_ticks", 1), ("reapproach_moves", 0)):
             t = getattr(self, name)
-            if isinstance(t, bool) or not isinstance(t, int) or t < 1:
-                raise ValueError(f"ServoConfig.{name} must be an integer >= 1, got {t!r}")
+            if isinstance(t, bool) or not isinstance(t, int) or t < lo:
+                raise ValueError(f"ServoConfig.{name} must be an integer >= {lo}, got {t!r}")
 
     def resolve(self, policy: object) -> ServoConfig:
         """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``)."""
         rate = self.rate_hz or float(getattr(policy, "rate_hz", None) or 10.0)
         step = self.step_mm or float(getattr(policy, "lambda_mm", None) or 1.0)
         speed = self.speed_mm_s or self.pace * step * rate
-        return ServoConfig(
-            **{**asdict(self), "rate_hz": rate, "step_mm": step, "speed_mm_s": speed}
-        )
+        return replace(self, rate_hz=rate, step_mm=step, speed_mm_s=speed)
 
 
 @dataclass(frozen=True)
@@ -190,6 +220,11 @@ class CorrectionResult:
     uncertain_count: int = 0  # ticks flagged uncertain
     max_disagreement: float | None = None  # largest disagreement score of the correction
     max_ood: float | None = None  # largest crop OOD score of the correction
+    # The re-approach (not counted in updates or distance_mm, which are the loop's):
+    reapproach_moves: int = 0  # setpoint shifts made
+    reapproach_distance_mm: float = 0.0  # their path length
+    seen_error_mm: float | None = None  # tip error first seen in the full frame (None: not looked
+    # or no tool found)
 
     @property
     def terminated(self) -> bool:
@@ -322,6 +357,9 @@ class _Correction:
         self._moves: deque[tuple[float, float, float]] = deque()
         self._may_settle = cfg.settle_s > 0 and subtask in cfg.settle_subtasks
         self.t_start = 0.0
+        self.reapproach_moves = 0
+        self.reapproach_distance = 0.0
+        self.seen_error: float | None = None
 
     def run(self) -> CorrectionResult:
         cfg = self.cfg
@@ -341,9 +379,10 @@ class _Correction:
         )
         outcome = "fault"
         error: str | None = None
-        rate = Rate(self.clock, self.rate_hz)
         try:
-            while True:
+            ended = self._reapproach() if self._may_reapproach() else None
+            rate = Rate(self.clock, self.rate_hz)
+            while ended is None:
                 now = self.clock.now()
                 if self.abort.is_set():
                     outcome = "aborted"
@@ -360,10 +399,11 @@ class _Correction:
                 with self.timer.cycle():
                     ended = self._tick(now)
                 if ended is not None:
-                    outcome = ended
                     break
                 if rate.sleep():
                     self.timer.count_overrun()
+            if ended is not None:
+                outcome = ended
         finally:
             self.robot.hold()
         self._travel(self.robot.commanded_pose())
@@ -387,6 +427,9 @@ class _Correction:
             uncertain_count=self.uncertain_count,
             max_disagreement=self.max_disagreement,
             max_ood=self.max_ood,
+            reapproach_moves=self.reapproach_moves,
+            reapproach_distance_mm=self.reapproach_distance,
+            seen_error_mm=self.seen_error,
         )
         log.info(
             "correction %s %s: %d updates, %.2f s, %.2f mm, faults %s, clips step %d radius %d",
@@ -400,6 +443,101 @@ class _Correction:
             self.radius_clips,
         )
         return result
+
+    # --- the re-approach ------------------------------------------------------------------
+    def _may_reapproach(self) -> bool:
+        cfg = self.cfg
+        return (
+            cfg.reapproach_mm > 0
+            and self.subtask in cfg.reapproach_subtasks
+            and callable(getattr(self.camera, "world_to_pixel", None))
+        )
+
+    def _reapproach(self) -> str | None:
+        """Shift the setpoint by the tip error seen in the full frame while it exceeds
+        ``reapproach_mm`` (see the module docstring). Returns an outcome only when the correction
+        must end here (an abort, or the robot not coming to rest in the time limit); a frame
+        without a tool, or one that cannot be read, leaves the setpoint to the loop."""
+        cfg = self.cfg
+        if self.abort.is_set():
+            return "aborted"
+        jac = self._pixel_jacobian(self.approach)
+        if jac is None:
+            return None
+        inv = np.linalg.inv(jac)
+        goal_px = np.asarray(self.camera.world_to_pixel(self.approach), dtype=float).reshape(2)
+        px_per_mm = math.sqrt(abs(float(np.linalg.det(jac))))
+        for i in range(cfg.reapproach_moves + 1):
+            frame = self._capture()
+            if frame is None or self.clock.now() - frame.t > cfg.max_frame_age_s:
+                return None  # no frame, or one from before the tool came to rest
+            tip = locate_tool_tip(frame.rgb, px_per_mm, cfg.tool_tip)
+            if tip is None:
+                log.info("re-approach %s: no tool in the frame", self.subtask)
+                return None
+            # The error is the tip against where the approach meant it to be (the setpoint when
+            # the correction began), so a second look measures what the first shift left.
+            base = self.robot.commanded_pose()
+            seen = inv @ (tip.uv - goal_px)
+            err = float(np.linalg.norm(seen))
+            if not math.isfinite(err):
+                return None
+            if i == 0:
+                self.seen_error = err
+            if err <= cfg.reapproach_mm or i == cfg.reapproach_moves:
+                return None
+            shift = -seen * max(0.0, 1.0 - cfg.reapproach_short_mm / err)
+            target, pulled = clip_to_disk(base.xy() + shift, self.approach, cfg.radius_mm)
+            self.radius_clips += pulled
+            log.info(
+                "re-approach %s: tip seen %.1f mm from the setpoint; shifting by (%.1f, %.1f) mm",
+                self.subtask,
+                err,
+                *(target - base.xy()),
+            )
+            if self.abort.is_set():
+                return "aborted"
+            self.robot.move_to(
+                Pose(float(target[0]), float(target[1]), base.roll), speed=cfg.reapproach_speed_mm_s
+            )
+            self.reapproach_moves += 1
+            self._record(Tick(self.clock.now(), "reapproach", frame.seq, target=_pair(target)))
+            ended = self._rest()
+            now_xy = self.robot.commanded_pose().xy()
+            self.reapproach_distance += float(np.linalg.norm(now_xy - base.xy()))
+            self._last_xy = now_xy  # the loop's path starts here
+            if ended is not None:
+                return ended
+        return None
+
+    def _rest(self) -> str | None:
+        """Wait until the robot is idle and ``reapproach_settle_s`` more; None, or the outcome
+        that ends the correction (abort, or the time limit passing first: the robot holds)."""
+        cfg = self.cfg
+        deadline = self.t_start + cfg.time_limit_s
+        poll = 1.0 / self.rate_hz
+        while self.robot.is_busy():
+            if self.abort.is_set():
+                return "aborted"
+            if self.clock.now() >= deadline - 1e-9:
+                return "timeout"
+            self.clock.sleep_until(self.clock.now() + poll)
+        self.clock.sleep_until(min(deadline, self.clock.now() + cfg.reapproach_settle_s))
+        return "aborted" if self.abort.is_set() else None
+
+    def _pixel_jacobian(self, xy: np.ndarray) -> np.ndarray | None:
+        """d(u, v)/d(x, y) px per mm of the camera's mapping at ``xy``; None if unusable."""
+        try:
+            p0 = np.asarray(self.camera.world_to_pixel(xy), dtype=float).reshape(2)
+            px = np.asarray(self.camera.world_to_pixel(xy + np.array([1.0, 0.0])), dtype=float)
+            py = np.asarray(self.camera.world_to_pixel(xy + np.array([0.0, 1.0])), dtype=float)
+            jac = np.stack([px.reshape(2) - p0, py.reshape(2) - p0], axis=1)
+        except Exception as e:  # a camera without a usable mapping: no re-approach
+            log.warning("re-approach off: the camera's world_to_pixel failed: %s", e)
+            return None
+        if not np.all(np.isfinite(jac)) or abs(float(np.linalg.det(jac))) < 1e-6:
+            return None
+        return jac
 
     # --- one tick --------------------------------------------------------------------------
     def _tick(self, now: float) -> str | None:

@@ -66,6 +66,10 @@ class SessionConfig:
     realtime: bool = False  # sim: pace simulated time to the wall clock
     #: dvrk: which arm and camera (``deploy.dvrk.HardwareConfig``; None: its defaults)
     hardware: HardwareConfig | None = None
+    #: the servo's re-approach gate (docs/DEPLOY.md, "Re-approach"; 0: off). None: the servo's
+    #: default in sim, off on the dVRK: its tool detector is fitted to simulated frames, so it
+    #: moves a real arm only when someone has checked it on that camera and turned it on.
+    reapproach_mm: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, str) or not self.model:
@@ -86,6 +90,18 @@ class SessionConfig:
             and 0 < self.omega <= 1
         ):
             raise ValueError(f"SessionConfig.omega must be in (0, 1], got {self.omega!r}")
+        r = self.reapproach_mm
+        if r is not None and not (
+            isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) and r >= 0
+        ):
+            raise ValueError(f"SessionConfig.reapproach_mm must be a number >= 0, got {r!r}")
+
+    def servo_config(self) -> ServoConfig:
+        """The daemon's servo settings (no per-tick trace; the re-approach as above)."""
+        r = self.reapproach_mm
+        if r is None:
+            r = ServoConfig.reapproach_mm if self.backend == "sim" else 0.0
+        return ServoConfig(record_trace=False, reapproach_mm=float(r))
 
 
 def check_pace(servo_cfg: ServoConfig) -> None:
@@ -349,6 +365,7 @@ def build_session(cfg: SessionConfig) -> RobotSession:
             perceive=s.perceive,
             referee=s.referee,
             world=s.world,
+            servo_cfg=cfg.servo_config(),
             realtime=cfg.realtime,
         )
     from .clock import WallClock
@@ -361,26 +378,42 @@ def build_session(cfg: SessionConfig) -> RobotSession:
     try:
         camera.connect()
         reg = load_registration(hw.registration) if hw.registration else None
-        return dvrk_session(robot, camera, clock, policy, reg)
+        return dvrk_session(robot, camera, clock, policy, reg, cfg.servo_config())
     except BaseException:
         robot.disconnect()
         raise
 
 
 def dvrk_session(
-    robot: Any, camera: Any, clock: Any, policy: Any, registration: Any = None
+    robot: Any,
+    camera: Any,
+    clock: Any,
+    policy: Any,
+    registration: Any = None,
+    servo_cfg: ServoConfig | None = None,
 ) -> RobotSession:
     """The dVRK session: with an RGB-D camera (``deploy.rgbd.RgbdHeightCamera``) and a
     registration that has a board frame, trials and block subtasks run through perception
-    (``deploy.vision_trial``); otherwise subtasks correct at the current pose only."""
+    (``deploy.vision_trial``); otherwise subtasks correct at the current pose only.
+    ``servo_cfg`` None: the servo's defaults with the re-approach off (``SessionConfig``)."""
     from .rgbd import RgbdHeightCamera
+
+    if servo_cfg is None:
+        servo_cfg = SessionConfig(model="-", backend="dvrk").servo_config()
     from .vision_trial import vision_trial_parts
 
     if registration is None or not isinstance(camera, RgbdHeightCamera):
         if registration is not None:
             log.warning("the camera gives no depth: trials need an RGB-D camera")
-        return RobotSession("dvrk", robot, camera, clock, policy)
+        return RobotSession("dvrk", robot, camera, clock, policy, servo_cfg=servo_cfg)
     perceive, referee = vision_trial_parts(camera, registration, clock, robot)
     return RobotSession(
-        "dvrk", robot, camera.colour(), clock, policy, perceive=perceive, referee=referee
+        "dvrk",
+        robot,
+        camera.colour(),
+        clock,
+        policy,
+        perceive=perceive,
+        referee=referee,
+        servo_cfg=servo_cfg,
     )

@@ -40,13 +40,15 @@ def servo_overrides(args: argparse.Namespace) -> dict:
         ("radius_mm", args.servo_radius),
         ("time_limit_s", args.time_limit),
         ("settle_s", args.settle),
+        ("reapproach_mm", args.reapproach),
     )
     return {k: v for k, v in pairs if v is not None}
 
 
 def servo_settings(args: argparse.Namespace) -> dict:
     """The servo limits this run used: the defaults with the command line's overrides."""
-    base = {k: getattr(ServoConfig, k) for k in ("radius_mm", "time_limit_s", "settle_s")}
+    keys = ("radius_mm", "time_limit_s", "settle_s", "reapproach_mm")
+    base = {k: getattr(ServoConfig, k) for k in keys}
     return base | servo_overrides(args)
 
 
@@ -99,6 +101,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                         "distance_mm": s[kind]["mean_correction_distance_mm"],
                         "timeouts": s[kind]["correction_timeouts"],
                         "settled": s[kind].get("correction_settled", 0),
+                        "reapproached": s[kind].get("reapproached", 0),
                     }
             if policy == "ivs" and "uncertainty" in s:
                 row[policy]["uncertainty"] = s["uncertainty"]["all"]["confusion"]
@@ -191,6 +194,9 @@ def main() -> None:
     ap.add_argument("--servo-radius", type=float, default=None, help="servo radius (mm)")
     ap.add_argument("--time-limit", type=float, default=None, help="correction time limit (s)")
     ap.add_argument("--settle", type=float, default=None, help="servo settle window (s, 0: off)")
+    ap.add_argument(
+        "--reapproach", type=float, default=None, help="servo re-approach gate (mm, 0: off)"
+    )
     ap.add_argument(
         "--hardest-of", type=int, default=None, metavar="N",
         help="draw N instruments and keep the n with the largest UNCAL tip error",

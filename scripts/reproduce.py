@@ -488,6 +488,10 @@ def differences(res: dict) -> str:
         for s in ivs
     ]
     efficiency_line = efficiency_difference(pick_upd, pick_mm, place_upd, place_mm, tout)
+    efficiency_line += reapproach_difference(
+        sum(int(s["pick"].get("reapproached") or 0) for s in ivs),
+        sum(int(s["pick"]["corrections"]) for s in ivs),
+    )
     hz8 = res.get(("k8", "A"), {}).get("update_hz_max")
     if flagged:
         cal_line = (
@@ -547,6 +551,20 @@ def efficiency_difference(
             "the completion then still runs from where the tool is."
         )
     return "\n".join(lines)
+
+
+def reapproach_difference(reapproached: int, picks: int) -> str:
+    """The servo's re-approach, which the paper's loop does not have, and how often it ran."""
+    from deploy.servo import ServoConfig
+
+    gate = ServoConfig().reapproach_mm
+    return (
+        f"\n- **Re-approach** (not in the paper): before a pick's loop the servo finds the tool's "
+        f"tip in the full frame and, when it is more than {gate:g} mm from the setpoint, shifts "
+        f"the setpoint by the error seen (docs/DEPLOY.md). In the three IVS cells above that "
+        f"happened before {reapproached} of {picks} pick corrections; the other corrections are "
+        "the paper's loop unchanged."
+    )
 
 
 def _settled(c: dict) -> int:

@@ -63,6 +63,11 @@ def add_serve_args(
     m.add_argument(
         "--kappa", type=int, default=None, help="members that must agree (None: the model's)"
     )
+    m.add_argument(
+        "--reapproach", type=float, default=None, metavar="MM",
+        help="re-approach gate of pick corrections (docs/DEPLOY.md, 'Re-approach'; 0: off). "
+        "None: on at the servo's default in sim, off on the dVRK until you turn it on",
+    )  # fmt: skip
     b = parser.add_argument_group("backend")
     b.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")
     b.add_argument("--instrument", default="A", help="sim: profile name or TOML path")
@@ -134,6 +139,7 @@ def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
         instrument=args.instrument,
         sim_seed=args.sim_seed,
         hardware=hardware,
+        reapproach_mm=args.reapproach,
     )
 
 

@@ -25,6 +25,7 @@ from deploy.servo import (
 )
 
 GOAL = np.array([52.0, 31.5])  # where the tip must end up
+LOOP = ServoConfig(reapproach_mm=0.0)  # the loop alone: no re-approach reading frames first
 START = Pose(50.0, 30.0, 0.3)
 
 
@@ -111,7 +112,9 @@ def identity_pre(rgb: np.ndarray, center: np.ndarray) -> np.ndarray:
 
 
 def correct(robot, cam, pol, clock, kind: str = "pick", **cfg):
-    """``run_correction`` on the identity preprocessing, peg at (0, 0), ``ServoConfig(**cfg)``."""
+    """``run_correction`` on the identity preprocessing, peg at (0, 0), ``ServoConfig(**cfg)``;
+    the loop alone unless ``reapproach_mm`` is given (tests/deploy/test_reapproach.py)."""
+    cfg.setdefault("reapproach_mm", 0.0)
     return run_correction(
         robot, cam, pol, identity_pre, (0, 0), kind, clock=clock, cfg=ServoConfig(**cfg)
     )
@@ -334,7 +337,7 @@ def test_missing_frames_hold() -> None:
     clock, robot, _ = setup()
     cam = FakeCamera(clock, script={1: None, 2: "raise"})
     pol = GoalPolicy(robot)
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock)
+    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock, cfg=LOOP)
     assert res.outcome == "terminated"
     assert res.faults["missing_frame"] == 2
     assert [t.event for t in res.trace][1:3] == ["hold:missing_frame"] * 2
@@ -354,7 +357,9 @@ def test_abort_between_ticks() -> None:
     abort = threading.Event()
     cam = FakeCamera(clock, hook=lambda i: abort.set() if i == 3 else None)
     pol = const_policy((1.0, 0.0))
-    res = run_correction(robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock, abort=abort)
+    res = run_correction(
+        robot, cam, pol, identity_pre, (0, 0), "pick", clock=clock, abort=abort, cfg=LOOP
+    )
     # set during tick 3's capture: tick 3 commands nothing, the loop ends before tick 4
     assert res.outcome == "aborted" and res.updates == 3 and len(robot.moves) == 3
     assert robot.holds[-1] == clock.now()
