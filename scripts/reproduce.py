@@ -557,11 +557,13 @@ def reapproach_difference(reapproached: int, picks: int) -> str:
     """The servo's re-approach, which the paper's loop does not have, and how often it ran."""
     from deploy.servo import ServoConfig
 
-    gate = ServoConfig().reapproach_mm
+    servo = ServoConfig()
     return (
         f"\n- **Re-approach** (not in the paper): before a pick's loop the servo finds the tool's "
-        f"tip in the full frame and, when it is more than {gate:g} mm from the setpoint, shifts "
-        f"the setpoint by the error seen (docs/DEPLOY.md). In the three IVS cells above that "
+        f"tip in the full frame and, when it is more than {servo.reapproach_mm:g} mm from where "
+        "the approach meant it to be, shifts the setpoint back by that error, stopping "
+        f"{servo.reapproach_short_mm:g} mm short of it (docs/DEPLOY.md). In the three IVS cells "
+        "above that "
         f"happened before {reapproached} of {picks} pick corrections; the other corrections are "
         "the paper's loop unchanged."
     )
