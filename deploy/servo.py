@@ -490,7 +490,8 @@ class _Correction:
             target, pulled = clip_to_disk(base.xy() + shift, self.approach, cfg.radius_mm)
             self.radius_clips += pulled
             log.info(
-                "re-approach %s: tip seen %.1f mm from the setpoint; shifting by (%.1f, %.1f) mm",
+                "re-approach %s: tip seen %.1f mm from the approach point; shifting the setpoint "
+                "by (%.1f, %.1f) mm",
                 self.subtask,
                 err,
                 *(target - base.xy()),
