@@ -97,11 +97,17 @@ class SessionConfig:
             raise ValueError(f"SessionConfig.reapproach_mm must be a number >= 0, got {r!r}")
 
     def servo_config(self) -> ServoConfig:
-        """The daemon's servo settings (no per-tick trace; the re-approach as above)."""
-        r = self.reapproach_mm
-        if r is None:
-            r = ServoConfig.reapproach_mm if self.backend == "sim" else 0.0
-        return ServoConfig(record_trace=False, reapproach_mm=float(r))
+        """The daemon's servo settings (``daemon_servo_config``)."""
+        return daemon_servo_config(self.backend, self.reapproach_mm)
+
+
+def daemon_servo_config(backend: str, reapproach_mm: float | None = None) -> ServoConfig:
+    """The servo a daemon session runs: no per-tick trace, and the re-approach at
+    ``reapproach_mm``, or when None at the servo's default in sim and off on the dVRK."""
+    r = reapproach_mm
+    if r is None:
+        r = ServoConfig.reapproach_mm if backend == "sim" else 0.0
+    return ServoConfig(record_trace=False, reapproach_mm=float(r))
 
 
 def check_pace(servo_cfg: ServoConfig) -> None:
@@ -395,11 +401,11 @@ def dvrk_session(
     """The dVRK session: with an RGB-D camera (``deploy.rgbd.RgbdHeightCamera``) and a
     registration that has a board frame, trials and block subtasks run through perception
     (``deploy.vision_trial``); otherwise subtasks correct at the current pose only.
-    ``servo_cfg`` None: the servo's defaults with the re-approach off (``SessionConfig``)."""
+    ``servo_cfg`` None: ``daemon_servo_config("dvrk")``, the re-approach off."""
     from .rgbd import RgbdHeightCamera
 
     if servo_cfg is None:
-        servo_cfg = SessionConfig(model="-", backend="dvrk").servo_config()
+        servo_cfg = daemon_servo_config("dvrk")
     from .vision_trial import vision_trial_parts
 
     if registration is None or not isinstance(camera, RgbdHeightCamera):

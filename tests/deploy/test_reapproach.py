@@ -15,7 +15,7 @@ from deploy.clock import FakeClock
 from deploy.daemon.args import add_serve_args, session_config_from_args
 from deploy.interfaces import Frame
 from deploy.servo import ServoConfig, run_correction
-from deploy.session import SessionConfig
+from deploy.session import SessionConfig, daemon_servo_config
 from sim2d.render import CameraModel, Look, Renderer
 
 CAM = CameraModel()
@@ -188,6 +188,8 @@ def test_eval_flag_and_the_daemon_defaults(capsys) -> None:
     # the daemon: on at the servo's default in sim, off on the dVRK unless asked for
     assert SessionConfig(model="m").servo_config().reapproach_mm == ServoConfig.reapproach_mm
     assert SessionConfig(model="m", backend="dvrk").servo_config().reapproach_mm == 0.0
+    assert daemon_servo_config("dvrk").reapproach_mm == 0.0
+    assert daemon_servo_config("sim").record_trace is False
     on = SessionConfig(model="m", backend="dvrk", reapproach_mm=5.0).servo_config()
     assert on.reapproach_mm == 5.0 and on.record_trace is False
     with pytest.raises(ValueError, match="reapproach_mm"):

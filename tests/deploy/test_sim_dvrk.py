@@ -101,6 +101,7 @@ def test_the_fake_arm_drives_the_simulated_instrument(setup) -> None:
 
 def test_full_trial_over_http_then_subtasks(setup) -> None:
     rig, session = setup["rig"], setup["session"]
+    assert session.servo.cfg.reapproach_mm == 0.0  # off on the dVRK unless asked for
     d = Daemon(ServeConfig(port=0), session).start()
     try:
         t0 = time.perf_counter()
