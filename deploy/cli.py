@@ -119,16 +119,12 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
                     f"--{flag.replace('_', '-')} must be a positive number, got {v}"
                 )
             extra[key] = v
-    settle = getattr(a, "settle", None)
-    if settle is not None:
-        if not (math.isfinite(settle) and settle >= 0):
-            raise cc.UsageError(f"--settle must be a number >= 0 (0: off), got {settle}")
-        extra["settle_s"] = settle
-    reapproach = getattr(a, "reapproach", None)
-    if reapproach is not None:
-        if not (math.isfinite(reapproach) and reapproach >= 0):
-            raise cc.UsageError(f"--reapproach must be a number >= 0 (0: off), got {reapproach}")
-        extra["reapproach_mm"] = reapproach
+    for flag, key in (("settle", "settle_s"), ("reapproach", "reapproach_mm")):
+        v = getattr(a, flag, None)
+        if v is not None:
+            if not (math.isfinite(v) and v >= 0):
+                raise cc.UsageError(f"--{flag} must be a number >= 0 (0: off), got {v}")
+            extra[key] = v
     if a.policy == "ivs" and not a.model:
         raise cc.UsageError("--policy ivs needs --model MODEL.onnx")
     if a.camera and a.perception != "vision":

@@ -135,7 +135,14 @@ class ServoConfig:
     tool_tip: ToolTipConfig = ToolTipConfig()
 
     def __post_init__(self) -> None:
-        for name in ("max_step_mm", "radius_mm", "time_limit_s", "max_frame_age_s", "pace"):
+        for name in (
+            "max_step_mm",
+            "radius_mm",
+            "time_limit_s",
+            "max_frame_age_s",
+            "pace",
+            "reapproach_speed_mm_s",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ServoConfig.{name} must be a positive number, got {v!r}")
@@ -157,9 +164,6 @@ class ServoConfig:
                 raise ValueError(
                     f"ServoConfig.{name} must be a sequence of subtask names, got {v!r}"
                 )
-        v = self.reapproach_speed_mm_s
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"ServoConfig.reapproach_speed_mm_s must be positive, got {v!r}")
         if not isinstance(self.tool_tip, ToolTipConfig):
             raise ValueError(f"ServoConfig.tool_tip must be a ToolTipConfig, got {self.tool_tip!r}")
         for name in ("rate_hz", "step_mm", "speed_mm_s"):
@@ -461,11 +465,11 @@ class _Correction:
         cfg = self.cfg
         if self.abort.is_set():
             return "aborted"
-        jac = self._pixel_jacobian(self.approach)
-        if jac is None:
+        mapping = self._pixel_mapping(self.approach)
+        if mapping is None:
             return None
+        goal_px, jac = mapping
         inv = np.linalg.inv(jac)
-        goal_px = np.asarray(self.camera.world_to_pixel(self.approach), dtype=float).reshape(2)
         px_per_mm = math.sqrt(abs(float(np.linalg.det(jac))))
         for i in range(cfg.reapproach_moves + 1):
             frame = self._capture()
@@ -526,8 +530,9 @@ class _Correction:
         self.clock.sleep_until(min(deadline, self.clock.now() + cfg.reapproach_settle_s))
         return "aborted" if self.abort.is_set() else None
 
-    def _pixel_jacobian(self, xy: np.ndarray) -> np.ndarray | None:
-        """d(u, v)/d(x, y) px per mm of the camera's mapping at ``xy``; None if unusable."""
+    def _pixel_mapping(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The camera's mapping at ``xy``: its pixel and d(u, v)/d(x, y) in px per mm; None if
+        unusable."""
         try:
             p0 = np.asarray(self.camera.world_to_pixel(xy), dtype=float).reshape(2)
             px = np.asarray(self.camera.world_to_pixel(xy + np.array([1.0, 0.0])), dtype=float)
@@ -536,9 +541,11 @@ class _Correction:
         except Exception as e:  # a camera without a usable mapping: no re-approach
             log.warning("re-approach off: the camera's world_to_pixel failed: %s", e)
             return None
-        if not np.all(np.isfinite(jac)) or abs(float(np.linalg.det(jac))) < 1e-6:
+        if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(p0))):
             return None
-        return jac
+        if abs(float(np.linalg.det(jac))) < 1e-6:
+            return None
+        return p0, jac
 
     # --- one tick --------------------------------------------------------------------------
     def _tick(self, now: float) -> str | None:
