@@ -16,11 +16,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .interfaces import Pose
+from deploy.interfaces import Pose
 
 if TYPE_CHECKING:
-    from .eval import EvalConfig
-    from .sim_backend import SimSession
+    from deploy.eval import EvalConfig
+    from deploy.sim_backend import SimSession
 
 log = logging.getLogger(__name__)
 

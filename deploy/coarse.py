@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .interfaces import Clock, Pose, Robot
-from .kit import GRASP_RADIUS_MM, N_WALLS, PEGS_MM  # noqa: F401  (PEGS_MM: re-exported)
+from deploy.interfaces import Clock, Pose, Robot
+from deploy.kit import GRASP_RADIUS_MM, N_WALLS, PEGS_MM  # noqa: F401  (PEGS_MM: re-exported)
 
 
 @dataclass(frozen=True)

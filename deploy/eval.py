@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .coarse import CoarseConfig, CoarsePolicy
-from .interfaces import Clock
-from .servo import ON_UNCERTAIN
-from .sim_backend import SimSession
-from .stats import rate_with_interval
-from .trial import TrialResult, run_trial, summarize
+from deploy.coarse import CoarseConfig, CoarsePolicy
+from deploy.interfaces import Clock
+from deploy.servo import ON_UNCERTAIN
+from deploy.sim_backend import SimSession
+from deploy.stats import rate_with_interval
+from deploy.trial import TrialResult, run_trial, summarize
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class EvalConfig:
 
 def _make_corrector(cfg: EvalConfig, session: SimSession) -> Callable | None:
     if cfg.policy == "ivs":
-        from .ivs import make_ivs_corrector  # onnxruntime only when needed
+        from deploy.ivs import make_ivs_corrector  # onnxruntime only when needed
 
         return make_ivs_corrector(cfg, session)
     return None
@@ -68,7 +68,7 @@ def _make_corrector(cfg: EvalConfig, session: SimSession) -> Callable | None:
 
 def _compensator(cfg: EvalConfig, session: SimSession):
     if cfg.policy == "cal":
-        from .cal import make_compensator
+        from deploy.cal import make_compensator
 
         return make_compensator(cfg, session)
     return None
@@ -77,7 +77,7 @@ def _compensator(cfg: EvalConfig, session: SimSession):
 def _registered_prior(cfg: EvalConfig) -> np.ndarray | None:
     if cfg.registration is None:
         return None
-    from .registration import load_registration
+    from deploy.registration import load_registration
 
     reg = load_registration(cfg.registration)
     if reg.board_to_px is None:
@@ -240,7 +240,7 @@ def provenance(cfg: EvalConfig) -> dict:
     """What produced this result: code, profile, model and its query parameters, seeds."""
     from sim2d.profile import load_profile
 
-    from .cli_common import version_string
+    from deploy.cli_common import version_string
 
     load_profile(cfg.instrument)  # raises naming the profile when it does not exist or is bad
     profile = _profile_path(cfg.instrument)
@@ -254,7 +254,7 @@ def provenance(cfg: EvalConfig) -> dict:
     if profile.exists():
         out["profile"]["digest"] = file_digest(profile)
     if cfg.policy == "ivs" and cfg.model:
-        from .onnx_policy import OnnxEnsemble
+        from deploy.onnx_policy import OnnxEnsemble
 
         pol = OnnxEnsemble(
             cfg.model,
@@ -395,6 +395,6 @@ def uncertainty_stats(trials: list[TrialResult]) -> dict:
 
 def write_json(summary: dict, path: str | Path) -> None:
     """Write an eval summary atomically (``deploy.cli_common.write_json``)."""
-    from .cli_common import write_json as _write
+    from deploy.cli_common import write_json as _write
 
     _write(summary, path)

@@ -7,13 +7,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .onnx_policy import OnnxEnsemble
-from .servo import ServoConfig, VisualServo
-from .trial import Corrector
+from deploy.onnx_policy import OnnxEnsemble
+from deploy.servo import ServoConfig, VisualServo
+from deploy.trial import Corrector
 
 if TYPE_CHECKING:
-    from .eval import EvalConfig
-    from .sim_backend import SimSession
+    from deploy.eval import EvalConfig
+    from deploy.sim_backend import SimSession
 
 log = logging.getLogger(__name__)
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from . import kit
+from deploy import kit
 
 TWO_THIRDS_PI = 2.0 * math.pi / 3.0
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .stats import wilson_interval
+from deploy.stats import wilson_interval
 
 KINDS = ("pick", "place", "transfer")
 

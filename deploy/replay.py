@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .eval import EvalConfig, run_one_trial, trial_row
-from .trial_video import FrameGrabClock, write_video
+from deploy.eval import EvalConfig, run_one_trial, trial_row
+from deploy.trial_video import FrameGrabClock, write_video
 
 
 @dataclass(frozen=True)

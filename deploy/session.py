@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from .coarse import PEGS_MM, CoarseConfig, CoarsePolicy, PickPlan
-from .dvrk import HardwareConfig
-from .onnx_policy import MAX_LAMBDA_MM, MAX_RATE_HZ, MAX_SPEED_MM_S
-from .perception import PerceptionError
-from .registration import load_registration
-from .servo import ServoConfig, VisualServo
-from .timing import CycleTimer
-from .trial import pick, place, run_trial, summarize
+from deploy.coarse import PEGS_MM, CoarseConfig, CoarsePolicy, PickPlan
+from deploy.dvrk import HardwareConfig
+from deploy.onnx_policy import MAX_LAMBDA_MM, MAX_RATE_HZ, MAX_SPEED_MM_S
+from deploy.perception import PerceptionError
+from deploy.registration import load_registration
+from deploy.servo import ServoConfig, VisualServo
+from deploy.timing import CycleTimer
+from deploy.trial import pick, place, run_trial, summarize
 
 log = logging.getLogger(__name__)
 
@@ -349,7 +349,7 @@ class RobotSession:
 
 def build_session(cfg: SessionConfig) -> RobotSession:
     """``ivs-deploy serve``: load the model once (warm), connect the backend."""
-    from .onnx_policy import OnnxEnsemble
+    from deploy.onnx_policy import OnnxEnsemble
 
     policy = OnnxEnsemble(
         cfg.model,
@@ -359,7 +359,7 @@ def build_session(cfg: SessionConfig) -> RobotSession:
         kappa=cfg.kappa,
     )
     if cfg.backend == "sim":
-        from .sim_backend import SimSession
+        from deploy.sim_backend import SimSession
 
         s = SimSession.make(cfg.instrument, cfg.sim_seed, render=True)
         return RobotSession(
@@ -374,8 +374,8 @@ def build_session(cfg: SessionConfig) -> RobotSession:
             servo_cfg=cfg.servo_config(),
             realtime=cfg.realtime,
         )
-    from .clock import WallClock
-    from .dvrk import build_hardware
+    from deploy.clock import WallClock
+    from deploy.dvrk import build_hardware
 
     hw = cfg.hardware or HardwareConfig()
     clock = WallClock()
@@ -402,11 +402,11 @@ def dvrk_session(
     registration that has a board frame, trials and block subtasks run through perception
     (``deploy.vision_trial``); otherwise subtasks correct at the current pose only.
     ``servo_cfg`` None: ``daemon_servo_config("dvrk")``, the re-approach off."""
-    from .rgbd import RgbdHeightCamera
+    from deploy.rgbd import RgbdHeightCamera
 
     if servo_cfg is None:
         servo_cfg = daemon_servo_config("dvrk")
-    from .vision_trial import vision_trial_parts
+    from deploy.vision_trial import vision_trial_parts
 
     if registration is None or not isinstance(camera, RgbdHeightCamera):
         if registration is not None:

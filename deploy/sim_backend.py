@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from .camera import MappedCamera
-from .interfaces import Camera, Clock, Frame, Robot
+from deploy.camera import MappedCamera
+from deploy.interfaces import Camera, Clock, Frame, Robot
 
 SIM_INSTALL_HINT = "the sim backend needs the simulator: pip install '.[sim]' (from a checkout)"
 
@@ -101,7 +101,7 @@ class SimSession:
         camera_ = camera_ if prior is None else MappedCamera(camera_, prior)
         session = cls(w, w.robot, camera_, w.clock, SimReferee(w.judge))
         if vision:
-            from .perception import VisionPerceiver
+            from deploy.perception import VisionPerceiver
 
             period = 1.0 / w.config.camera_fps
             session.vision = VisionPerceiver(

@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from .dvrk import DvrkRobot
-from .dvrk_connection import DvrkConfig, PsmMapping
-from .fake_dvrk import FakeDvrk, FakeMoveHandle, FakePSM, Frame
-from .interfaces import Pose
-from .rgbd import Intrinsics, RgbdFrame
-from .sim_backend import SimColourCamera, _sim2d
+from deploy.dvrk import DvrkRobot
+from deploy.dvrk_connection import DvrkConfig, PsmMapping
+from deploy.fake_dvrk import FakeDvrk, FakeMoveHandle, FakePSM, Frame
+from deploy.interfaces import Pose
+from deploy.rgbd import Intrinsics, RgbdFrame
+from deploy.sim_backend import SimColourCamera, _sim2d
 
 #: jaw angle (rad) where jaws closed on a block wall stop
 HELD_JAW_RAD = math.radians(8.0)
@@ -264,8 +264,8 @@ def registration_rig(rig: SimDvrkRig) -> Any:
     """The ``deploy.registration.Rig`` that ``register`` drives on this setup: the adapter,
     RGB-D frames (colour, height above the fitted board plane, depth, intrinsics) and
     simulated time; the prior is the camera's nominal mapping (never the true one)."""
-    from .registration import Rig
-    from .rgbd import RgbdHeightCamera
+    from deploy.registration import Rig
+    from deploy.rgbd import RgbdHeightCamera
 
     heights = RgbdHeightCamera(rig.camera, rig.world.camera.affine)
 

@@ -32,10 +32,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from .eval import EvalConfig, file_digest, provenance, run_one_trial, summarize_cell
-from .sweep_spec import Cell, SpecError, SweepSpec, expand, file_fields
-from .sweep_store import TrialStore, atomic_write, lock, plain
-from .trial import TrialResult
+from deploy.eval import EvalConfig, file_digest, provenance, run_one_trial, summarize_cell
+from deploy.sweep_spec import Cell, SpecError, SweepSpec, expand, file_fields
+from deploy.sweep_store import TrialStore, atomic_write, lock, plain
+from deploy.trial import TrialResult
 
 log = logging.getLogger(__name__)
 
@@ -268,7 +268,7 @@ def run_sweep(cfg: SweepConfig) -> SweepResult:
         t_run = time.perf_counter()
         try:
             if chunks and cfg.engine == "ray":
-                from .sweep_ray import run_ray
+                from deploy.sweep_ray import run_ray
 
                 workers = run_ray(chunks, cfg.address, cfg.workers, on_done)
             elif chunks:
@@ -279,7 +279,7 @@ def run_sweep(cfg: SweepConfig) -> SweepResult:
         run_s = time.perf_counter() - t_run
         cells = [_cell_result(p, done[p.key], ran[p.key]) for p in planned]
         result = SweepResult(cells, sum(ran.values()), reused, 0.0, run_s, cfg.engine, workers)
-        from .sweep_tables import write_outputs
+        from deploy.sweep_tables import write_outputs
 
         result.outputs = write_outputs(cfg.spec, result, out, plot=cfg.plot)
         result.wall_s = time.perf_counter() - t0
@@ -297,7 +297,7 @@ def _cell_result(p: PlannedCell, stored: dict[int, dict], ran: int) -> CellResul
 
 
 def _manifest(cfg: SweepConfig, result: SweepResult) -> dict:
-    from .cli_common import version_string
+    from deploy.cli_common import version_string
 
     spec = cfg.spec
     return {

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from . import cli_common as cc
-from .stats import format_rate
-from .sweep import ENGINES, SweepConfig, SweepResult, run_sweep
-from .sweep_spec import load_spec
+from deploy import cli_common as cc
+from deploy.stats import format_rate
+from deploy.sweep import ENGINES, SweepConfig, SweepResult, run_sweep
+from deploy.sweep_spec import load_spec
 
 
 def format_sweep(r: SweepResult) -> str:
@@ -38,7 +38,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         raise NotADirectoryError(f"--out {a.out}: is a file, expected a folder")
     spec = load_spec(a.spec)
     if a.engine == "ray":
-        from .sweep_ray import import_ray
+        from deploy.sweep_ray import import_ray
 
         import_ray()  # no Ray: say so now, not after planning
     cfg = SweepConfig(

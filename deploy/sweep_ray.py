@@ -24,8 +24,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .sweep import Chunk, run_chunk
-from .sweep_spec import file_fields
+from deploy.sweep import Chunk, run_chunk
+from deploy.sweep_spec import file_fields
 
 log = logging.getLogger(__name__)
 

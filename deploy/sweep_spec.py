@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .eval import EvalConfig
-from .servo import ON_UNCERTAIN
+from deploy.eval import EvalConfig
+from deploy.servo import ON_UNCERTAIN
 
 POLICIES = ("uncal", "cal", "ivs")
 PERCEPTION = ("truth", "vision")

@@ -13,12 +13,12 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .eval import trial_row
-from .sweep_store import atomic_write, plain
+from deploy.eval import trial_row
+from deploy.sweep_store import atomic_write, plain
 
 if TYPE_CHECKING:
-    from .sweep import CellResult, SweepResult
-    from .sweep_spec import SweepSpec
+    from deploy.sweep import CellResult, SweepResult
+    from deploy.sweep_spec import SweepSpec
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ def write_outputs(spec: SweepSpec, result: SweepResult, out: Path, plot: bool) -
     written["cells.json"] = str(out / "cells.json")
     if plot:
         try:
-            from .plots import plot_sweep
+            from deploy.plots import plot_sweep
 
             written["plot"] = str(plot_sweep(result.cells, out / "sweep.png", spec.name))
         except ImportError as e:

@@ -19,9 +19,9 @@ from typing import Protocol
 
 import numpy as np
 
-from .coarse import CoarsePolicy, PickPlan, plan_pick
-from .interfaces import Clock
-from .perception import PerceptionError
+from deploy.coarse import CoarsePolicy, PickPlan, plan_pick
+from deploy.interfaces import Clock
+from deploy.perception import PerceptionError
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .perception import VisionObservation
+from deploy.perception import VisionObservation
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ def vision_trial_parts(
 ) -> tuple[RobotFramePerceiver, VisionReferee]:
     """Perception in the robot frame and the referee, from a camera giving height frames and
     a registration with a board frame (``board_to_px`` the layout prior, ``board_to_robot``)."""
-    from .perception import VisionPerceiver
+    from deploy.perception import VisionPerceiver
 
     if registration.board_to_px is None or registration.board_to_robot is None:
         raise ValueError(

@@ -32,7 +32,7 @@ The session (``deploy.session.RobotSession``, or a fake in tests) must provide::
                                                  # or the exception's ``status``)
 """
 
-from .args import (
+from deploy.daemon.args import (
     SessionFactory,
     add_serve_args,
     cmd_serve,
@@ -40,11 +40,11 @@ from .args import (
     serve_config_from_args,
     session_config_from_args,
 )
-from .config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind, is_loopback
-from .jobs import Job, JobRunner
-from .logs import JsonFormatter, configure_logging
-from .server import BindError, Daemon, Session, serve
-from .validate import KIT_BLOCKS, KIT_PEGS, RequestError, parse_body
+from deploy.daemon.config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind, is_loopback
+from deploy.daemon.jobs import Job, JobRunner
+from deploy.daemon.logs import JsonFormatter, configure_logging
+from deploy.daemon.server import BindError, Daemon, Session, serve
+from deploy.daemon.validate import KIT_BLOCKS, KIT_PEGS, RequestError, parse_body
 
 __all__ = [
     "KIT_BLOCKS",

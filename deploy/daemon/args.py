@@ -20,9 +20,9 @@ from typing import Any
 from deploy.dvrk import add_hardware_args, hardware_config_from_args
 from deploy.session import SessionConfig, build_session
 
-from .config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
-from .logs import configure_logging
-from .server import Session, serve
+from deploy.daemon.config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
+from deploy.daemon.logs import configure_logging
+from deploy.daemon.server import Session, serve
 
 log = logging.getLogger(__name__)
 

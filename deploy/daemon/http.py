@@ -29,8 +29,8 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any
 
-from .config import LOOPBACK_NAMES, is_loopback
-from .validate import (
+from deploy.daemon.config import LOOPBACK_NAMES, is_loopback
+from deploy.daemon.validate import (
     RequestError,
     bool_field,
     content_length,
@@ -42,7 +42,7 @@ from .validate import (
 )
 
 if TYPE_CHECKING:
-    from .server import Daemon
+    from deploy.daemon.server import Daemon
 
 log = logging.getLogger(__name__)
 

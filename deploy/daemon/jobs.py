@@ -17,7 +17,7 @@ import time
 from collections import Counter, deque
 from typing import Any
 
-from .validate import RequestError
+from deploy.daemon.validate import RequestError
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ import logging
 import sys
 from typing import Any
 
-from .config import ServeConfig
+from deploy.daemon.config import ServeConfig
 
 
 class JsonFormatter(logging.Formatter):

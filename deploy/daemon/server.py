@@ -15,10 +15,10 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from .config import ServeConfig, check_bind
-from .http import Handler, Server
-from .jobs import JobRunner, jsonable
-from .logs import configure_logging
+from deploy.daemon.config import ServeConfig, check_bind
+from deploy.daemon.http import Handler, Server
+from deploy.daemon.jobs import JobRunner, jsonable
+from deploy.daemon.logs import configure_logging
 
 log = logging.getLogger(__name__)
 
