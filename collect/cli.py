@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 from collect.lock import read_holder
 from collect.schema import SUBTASKS
 from collect.store import DemoReader, check_store, store_size_bytes
-from deploy import cli_common as cc
-from deploy.camera import CAMERA_SPEC_HELP
+from deploy.core import conventions as cc
+from deploy.vision.camera import CAMERA_SPEC_HELP
 
 if TYPE_CHECKING:
     from collect.protocol import ProtocolConfig
@@ -283,7 +283,7 @@ def cmd_teleop(a: argparse.Namespace) -> int:
         import dataclasses
 
         from collect.dvrk_backend import DvrkRecorderConfig, _default_dvrk
-        from deploy.dvrk import load_dvrk_config
+        from deploy.robot.dvrk_connection import load_dvrk_config
 
         if not a.instrument:
             raise cc.UsageError("--backend dvrk needs --instrument NAME (its label in the store)")
@@ -376,7 +376,7 @@ def _add_teleop(sub: Any) -> None:
     )  # fmt: skip
     s.add_argument(
         "--dry-run", action="store_true",
-        help="dvrk: record from the in-package fake arm (deploy.fake_dvrk), e.g. with --camera fake",
+        help="dvrk: record from the in-package fake arm (deploy.robot.fake_dvrk), e.g. with --camera fake",
     )  # fmt: skip
     cc.add_json(s, "the session summary")
     s.set_defaults(func=cmd_teleop)

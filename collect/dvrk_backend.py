@@ -7,9 +7,9 @@ The trial's scene is set up by hand: the backend says what to set up and the ope
 (`collect.operators.ConsoleRecorder`) starts recording with a key.
 
 The connection (crtk import, ral, psm) and the robot-frame mapping (board mm <-> PSM metres) are
-the deploy package's one dVRK connection (`deploy.dvrk_connection`), so recorded demonstrations
+the deploy package's one dVRK connection (`deploy.robot.dvrk_connection`), so recorded demonstrations
 and the deployed servo share one frame convention. crtk, dvrk and PyKDL are imported only when
-`DvrkBackend.connect` runs without injected modules (tests inject `deploy.fake_dvrk.FakeDvrk`).
+`DvrkBackend.connect` runs without injected modules (tests inject `deploy.robot.fake_dvrk.FakeDvrk`).
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 
 from collect.protocol import Scene, Trial, camera_attrs
-from deploy.clock import WallClock
-from deploy.dvrk_connection import DvrkConfig, DvrkConnection, crtk_value
-from deploy.interfaces import Camera, Clock, Pose
-from deploy.kit import PEGS_MM
+from deploy.core.clock import WallClock
+from deploy.core.interfaces import Camera, Clock, Pose
+from deploy.core.kit import PEGS_MM
+from deploy.robot.dvrk_connection import DvrkConfig, DvrkConnection, crtk_value
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ class DvrkBackend:
 
     Args:
         cfg: recorder settings.
-        camera: a ``deploy.interfaces.Camera`` (e.g. ``deploy.camera.RosImageCamera``) whose
+        camera: a ``deploy.core.interfaces.Camera`` (e.g. ``deploy.vision.camera.RosImageCamera``) whose
             ``world_to_pixel`` is registered to the board.
         modules: object with ``crtk``, ``dvrk``, ``PyKDL`` (a fake); None imports the real ones.
         clock: ``now()`` / ``sleep_until(t)``; wall time by default.

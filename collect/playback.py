@@ -1,4 +1,4 @@
-"""Play a recorded episode back as a camera (``deploy.camera.PlaybackCamera``), for dry runs."""
+"""Play a recorded episode back as a camera (``deploy.vision.camera.PlaybackCamera``), for dry runs."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from collect.store import DemoReader
-from deploy.camera import CameraConfig, PlaybackCamera
-from deploy.interfaces import Clock
+from deploy.core.interfaces import Clock
+from deploy.vision.camera import CameraConfig, PlaybackCamera
 
 
 def frames_from_demo_store(path: str | Path, episode: int) -> np.ndarray:

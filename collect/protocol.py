@@ -25,7 +25,7 @@ import numpy as np
 
 from collect.schema import SUBTASKS
 from collect.store import DemoWriter
-from deploy.kit import N_PEGS
+from deploy.core.kit import N_PEGS
 
 log = logging.getLogger(__name__)
 

@@ -39,8 +39,8 @@ from collect.protocol import (
 )
 from collect.schema import StoreError
 from collect.store import DemoWriter, store_size_bytes
-from deploy.camera import CameraConfig, load_camera_config, open_camera
-from deploy.interfaces import Camera, Clock
+from deploy.core.interfaces import Camera, Clock
+from deploy.vision.camera import CameraConfig, load_camera_config, open_camera
 
 if TYPE_CHECKING:
     from collect.dvrk_backend import DvrkRecorderConfig
@@ -76,11 +76,11 @@ class TeleopConfig:
     view_png: Path | None = Path("ivs-view.png")  # sim: the newest frame, for any image viewer
     durable: bool = True  # human demonstrations are precious: fsync every commit
     dvrk: DvrkRecorderConfig | None = None  # None = defaults
-    camera: str = "opencv:0"  # dvrk: KIND:SOURCE, see deploy.camera.open_camera
+    camera: str = "opencv:0"  # dvrk: KIND:SOURCE, see deploy.vision.camera.open_camera
     camera_config: Path | None = None  # dvrk: TOML/JSON with the camera's world->pixel affine
     realtime: bool = True  # sim: pace the simulation to the wall clock (tests turn it off)
     allow_mixed: bool = False  # resume a store recorded with another instrument
-    dry_run: bool = False  # dvrk: record from deploy.fake_dvrk.FakeDvrk instead of the arm
+    dry_run: bool = False  # dvrk: record from deploy.robot.fake_dvrk.FakeDvrk instead of the arm
 
 
 @dataclass
@@ -222,7 +222,7 @@ def record_teleop(
 
             dcfg = cfg.dvrk or DvrkRecorderConfig(instrument=cfg.instrument)
             if modules is None and cfg.dry_run:
-                from deploy.fake_dvrk import FakeDvrk
+                from deploy.robot.fake_dvrk import FakeDvrk
 
                 modules = FakeDvrk(convention="tuple")
             cam = camera if camera is not None else stack.enter_context(_open_camera(cfg))
@@ -245,6 +245,6 @@ def record_teleop(
 
 
 def _open_camera(cfg: TeleopConfig) -> Camera:
-    """The dVRK recorder's camera from its ``KIND:SOURCE`` spec (``deploy.camera.open_camera``)."""
+    """The dVRK recorder's camera from its ``KIND:SOURCE`` spec (``deploy.vision.camera.open_camera``)."""
     ccfg = load_camera_config(cfg.camera_config) if cfg.camera_config else CameraConfig()
     return open_camera(cfg.camera, ccfg)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.kit import N_PEGS
+from deploy.core.kit import N_PEGS
 
 LAYOUT = "ivs-demo"
 """Root attribute ``layout``: what kind of store this is."""
@@ -28,7 +28,7 @@ READABLE_VERSIONS = (1, 2)
 """Versions this code reads. A v1 store has no ``meta/row_digest``: its meta rows are
 range-checked but not digested."""
 
-# Pegs on the FLS peg-transfer kit; ``meta/peg`` is an id in ``0..N_PEGS-1`` (deploy.kit).
+# Pegs on the FLS peg-transfer kit; ``meta/peg`` is an id in ``0..N_PEGS-1`` (deploy.core.kit).
 
 SUBTASKS = ("pick", "place")
 """The two subtasks of a peg transfer, in the order the ONNX ``subtask`` input numbers them."""

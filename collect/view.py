@@ -15,7 +15,7 @@ import numpy as np
 
 from collect.protocol import camera_affine
 from collect.store import DemoReader
-from deploy.trial_video import legend_bar
+from deploy.vision.video import legend_bar
 
 TARGET = (60, 230, 60)  # green: the target peg (meta peg_px)
 ENCODER = (80, 160, 255)  # blue: the tool path from the encoders

@@ -20,13 +20,13 @@ import math
 import sys
 from pathlib import Path
 
-from deploy import cli_common as cc
+from deploy.core import conventions as cc
 from deploy.daemon import add_serve_args
-from deploy.dvrk import add_hardware_args
-from deploy.eval import EvalConfig, evaluate
-from deploy.servo import ServoConfig
-from deploy.stats import format_rate
-from deploy.sweep_cli import add_sweep_args
+from deploy.policy.servo import ServoConfig
+from deploy.rig.hardware import add_hardware_args
+from deploy.sweeps.cli import add_sweep_args
+from deploy.trials.eval import EvalConfig, evaluate
+from deploy.trials.stats import format_rate
 
 PROG = "ivs-deploy"
 
@@ -164,20 +164,20 @@ def cmd_eval(a: argparse.Namespace) -> int:
     cc.check_out(a.json, "--json")
     cc.check_out(a.plot, "--plot")
     if a.plot:
-        from deploy.plots import pyplot
+        from deploy.trials.plots import pyplot
 
         pyplot()  # no matplotlib: say so now, not after the trials
     summary, _ = evaluate(cfg, progress=not a.no_progress)
     cc.emit(summary, a.json, lambda: format_summary(summary))
     if a.plot:
-        from deploy.plots import plot_eval
+        from deploy.trials.plots import plot_eval
 
         print(f"wrote {plot_eval([summary], a.plot)}", file=sys.stderr)
     return 0
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
-    from deploy.replay import ReplayConfig, replay
+    from deploy.trials.replay import ReplayConfig, replay
 
     for path, flag in ((a.out, "--out"), (a.frame, "--frame"), (a.json, "--json")):
         cc.check_out(path, flag)
@@ -206,7 +206,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
 
 
 def cmd_plot(a: argparse.Namespace) -> int:
-    from deploy.plots import plot_eval
+    from deploy.trials.plots import plot_eval
 
     summaries = []
     for path in a.results:
@@ -237,8 +237,8 @@ def _registration_summary(reg) -> dict:
 
 
 def cmd_register(a: argparse.Namespace) -> int:
-    from deploy.dvrk import hardware_config_from_args
-    from deploy.registration import RegistrationConfig, register
+    from deploy.rig.hardware import hardware_config_from_args
+    from deploy.rig.register import RegistrationConfig, register
 
     cc.check_out(a.out, "--out")
     cc.check_out(a.json, "--json")
@@ -271,7 +271,7 @@ def cmd_register(a: argparse.Namespace) -> int:
 
 
 def cmd_perceive(a: argparse.Namespace) -> int:
-    from deploy.overlay import PerceiveConfig, perceive_overlay
+    from deploy.vision.overlay import PerceiveConfig, perceive_overlay
 
     cc.check_out(a.out, "--out")
     cc.check_out(a.json, "--json")

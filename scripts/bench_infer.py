@@ -34,7 +34,7 @@ if str(ROOT) not in sys.path:
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
 
-from deploy.preprocess import PreprocessConfig, preprocess  # noqa: E402
+from deploy.policy.preprocess import PreprocessConfig, preprocess  # noqa: E402
 from train.export import export_model  # noqa: E402
 from train.model import Ensemble, ModelConfig  # noqa: E402
 

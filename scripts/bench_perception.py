@@ -1,4 +1,4 @@
-"""Localisation bench: ``deploy.perception`` against the simulator's judge.
+"""Localisation bench: ``deploy.vision.perception`` against the simulator's judge.
 
 Random trial-like scenes (3-6 blocks on random pegs, sometimes one block in the jaws in transit
 above the board or one dropped beside a peg by a failed place, the tool often hovering over the
@@ -24,7 +24,7 @@ import time
 import cv2
 import numpy as np
 
-from deploy.perception import PerceptionError, perceive_frame
+from deploy.vision.perception import PerceptionError, perceive_frame
 from sim2d import PEGS_MM, PegWorld, Pose, sample_camera_profile
 from sim2d import geometry as g
 

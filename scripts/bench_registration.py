@@ -1,6 +1,6 @@
 """Registration on the simulator, measured against the truth the robot never sees.
 
-For each camera profile and instrument: run ``deploy.registration.register`` (the ball on the
+For each camera profile and instrument: run ``deploy.rig.register.register`` (the ball on the
 shaft against the encoder pose) and report, as RMS over a 2 mm grid on the board, in pixels:
 
 - ``board_px``: the layout's board->pixel map vs the camera's true one (``Judge.camera_affine``);
@@ -24,8 +24,8 @@ import json
 import numpy as np
 
 import sim2d
-from deploy.registration import RegistrationConfig, register
-from deploy.registration_fit import apply_affine, fit_affine_2d
+from deploy.rig.register import RegistrationConfig, register
+from deploy.vision.registration_fit import apply_affine, fit_affine_2d
 
 
 def board_grid() -> np.ndarray:

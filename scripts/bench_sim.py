@@ -7,9 +7,9 @@ import argparse
 import json
 import time
 
-from deploy.coarse import CoarsePolicy
-from deploy.sim_backend import SimSession
-from deploy.trial import run_trial
+from deploy.policy.coarse import CoarsePolicy
+from deploy.rig.sim import SimSession
+from deploy.trials.trial import run_trial
 from sim2d.cli import bench
 
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from reproduce import paper_spec  # scripts/ is on sys.path when this runs as a script
 
-from deploy.sweep import SweepConfig, run_sweep
+from deploy.sweeps.sweep import SweepConfig, run_sweep
 
 WALL_COLUMNS = ("wall_s",)
 

@@ -49,7 +49,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from deploy.preprocess import PreprocessConfig  # noqa: E402
+from deploy.policy.preprocess import PreprocessConfig  # noqa: E402
 from train.dataset import AugmentConfig, Augmenter, DemoData, load_demos, split_episodes  # noqa: E402
 from train.device import keep_freed_memory, resolve_precision  # noqa: E402
 from train.fit import (  # noqa: E402

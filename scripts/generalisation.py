@@ -28,8 +28,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from deploy.eval import EvalConfig, evaluate
-from deploy.servo import ServoConfig
+from deploy.policy.servo import ServoConfig
+from deploy.trials.eval import EvalConfig, evaluate
 from sim2d.distribution import load_distribution, write_draws
 from sim2d.profile import load_profile
 

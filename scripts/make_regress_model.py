@@ -71,7 +71,7 @@ def main() -> None:
         ],
         check=True,
     )
-    from deploy.onnx_policy import OnnxEnsemble
+    from deploy.policy.onnx_policy import OnnxEnsemble
 
     crops = reference_crops()
     pol = OnnxEnsemble(MODEL)

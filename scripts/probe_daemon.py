@@ -54,7 +54,7 @@ sys.exit(serve(ServeConfig(port=0), CountingSession()))
 # Run with PYTHONPATH=<tree>: try to load each model path; print what happened as JSON.
 LOAD_CHILD = r"""
 import json, sys
-from deploy.onnx_policy import OnnxEnsemble
+from deploy.policy.onnx_policy import OnnxEnsemble
 out = {}
 for path in sys.argv[1:]:
     try:

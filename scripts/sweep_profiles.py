@@ -59,8 +59,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.seed >= 50000 or args.cal_seed >= 50000:
         raise SystemExit("sweep seeds must be development seeds (< 50000)")
-    from deploy.sweep import SweepConfig, run_sweep
-    from deploy.sweep_spec import Grid, SweepSpec
+    from deploy.sweeps.spec import Grid, SweepSpec
+    from deploy.sweeps.sweep import SweepConfig, run_sweep
 
     work = args.work or args.profiles / "_sweep"
     work.mkdir(parents=True, exist_ok=True)

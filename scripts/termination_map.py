@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from deploy.coarse import CoarseConfig, plan_pick
-from deploy.onnx_policy import OnnxEnsemble
-from deploy.plots import _save, pyplot
-from deploy.servo import preprocess_from_policy
+from deploy.policy.coarse import CoarseConfig, plan_pick
+from deploy.policy.onnx_policy import OnnxEnsemble
+from deploy.policy.servo import preprocess_from_policy
+from deploy.trials.plots import _save, pyplot
 from sim2d import PegWorld, Pose
 from sim2d import geometry as g
 

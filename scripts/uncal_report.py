@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.eval import EvalConfig, evaluate
+from deploy.trials.eval import EvalConfig, evaluate
 
 PAPER = {"A": 72.6, "B": 31.3, "C": 47.2, "ideal": None}
 PAPER_PICK_A = 96.3

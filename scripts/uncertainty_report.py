@@ -24,8 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from deploy.eval import EvalConfig, evaluate
-from deploy.onnx_policy import OnnxEnsemble
+from deploy.policy.onnx_policy import OnnxEnsemble
+from deploy.trials.eval import EvalConfig, evaluate
 
 KINDS = ("pick", "place", "all")
 
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--trials, --draws and --uncertain-ticks must be >= 1")
     out = run(args)
     if args.json:
-        from deploy.cli_common import write_json
+        from deploy.core.conventions import write_json
 
         write_json(out, args.json)
     print(format_report(out))

@@ -20,8 +20,9 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from deploy.eval import EvalConfig, evaluate
-from deploy.registration import RegistrationConfig, load_registration, register
+from deploy.rig.register import RegistrationConfig, register
+from deploy.trials.eval import EvalConfig, evaluate
+from deploy.vision.registration import load_registration
 
 POLICIES = ("ivs", "uncal")
 BEGIN, END = "<!-- vision-vs-truth:begin -->", "<!-- vision-vs-truth:end -->"

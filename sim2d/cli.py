@@ -7,7 +7,7 @@
 
 Options follow the convention of all four tools (docs/CLI.md). sim2d imports none of our other
 packages, so the few lines of that convention it needs are written out here (``_run``,
-``_version``) instead of coming from ``deploy.cli_common``; a test checks that both agree.
+``_version``) instead of coming from ``deploy.core.conventions``; a test checks that both agree.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ PROG = "ivs-sim"
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """As ``deploy.cli_common.HelpFormatter``: defaults on every optional flag with a value."""
+    """As ``deploy.core.conventions.HelpFormatter``: defaults on every optional flag with a value."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
         if action.required or action.nargs == 0:
@@ -82,7 +82,7 @@ class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaults
 
 
 def _version() -> str:
-    """``"ivs-sim 0.1.0 (git 1a2b3c4)"``, as ``deploy.cli_common.version_string`` writes it."""
+    """``"ivs-sim 0.1.0 (git 1a2b3c4)"``, as ``deploy.core.conventions.version_string`` writes it."""
     try:
         version = metadata.version("ivs")
     except metadata.PackageNotFoundError:
@@ -99,7 +99,7 @@ def _version() -> str:
 
 
 class _Stderr(logging.StreamHandler):
-    """Logs to the current ``sys.stderr`` (as ``deploy.cli_common.StderrHandler``)."""
+    """Logs to the current ``sys.stderr`` (as ``deploy.core.conventions.StderrHandler``)."""
 
     @property  # type: ignore[override]
     def stream(self):

@@ -17,7 +17,7 @@ import collect.cli
 import deploy.cli
 import sim2d.cli
 import train.cli
-from deploy import cli_common
+from deploy.core import conventions as cli_common
 
 TOOLS = {
     "ivs-sim": (sim2d.cli.build_parser, sim2d.cli.main, "sim2d.cli"),

@@ -2,7 +2,7 @@
 
 Following Hwang et al. (2020): an LSTM over a short window of commanded waypoints (x, y, roll)
 predicts the true tip position after the last one; a small ensemble (median) is exported to ONNX
-for ``deploy.cal``, which inverts it iteratively to compensate commands. Features are computed
+for ``deploy.policy.cal``, which inverts it iteratively to compensate commands. Features are computed
 inside the graph, so deploy feeds raw commands.
 
     ivs-train calibrate --data cal_A.npz --out cal_A.onnx
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from deploy.cal import FORMAT, FORMAT_VERSION  # the reader owns the format
+from deploy.policy.cal import FORMAT, FORMAT_VERSION
 
 log = logging.getLogger(__name__)
 

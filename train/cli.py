@@ -16,8 +16,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deploy import cli_common as cc
-from deploy.preprocess import PreprocessConfig
+from deploy.core import conventions as cc
+from deploy.policy.preprocess import PreprocessConfig
 from train.dataset import AugmentConfig
 from train.device import DEVICES, PRECISIONS
 from train.model import ModelConfig
@@ -232,7 +232,7 @@ def _redraw_curves(run: Path, model: Path) -> dict[str, object]:
     """Redraw the run's curves.png naming the omega / kappa the exported model carries."""
     import json
 
-    from deploy.onnx_policy import OnnxEnsemble
+    from deploy.policy.onnx_policy import OnnxEnsemble
     from train.curves import plot_curves
 
     pol = OnnxEnsemble(model, warmup=0)

@@ -1,7 +1,7 @@
 """Training data: demos -> preprocessed crops + labels, trajectory-level splits, augmentation.
 
 Demonstrations are read only through ``collect.store.DemoReader`` (see docs/CONTRACTS.md);
-frames are preprocessed with ``deploy.preprocess.preprocess``, the implementation the robot
+frames are preprocessed with ``deploy.policy.preprocess.preprocess``, the implementation the robot
 uses on live frames, and labelled with :mod:`train.labels` from the encoder positions.
 
 Splits are by trajectory, never by frame: a validation set of trajectories (stratified by
@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from collect.schema import EpisodeError
-from deploy.preprocess import PreprocessConfig, preprocess
+from deploy.policy.preprocess import PreprocessConfig, preprocess
 from train.labels import LAMBDA_MM, NU_MM, extract
 from train.model import SUBTASKS
 

@@ -29,7 +29,7 @@ import onnxruntime as ort
 import torch
 from safetensors.torch import load_file
 
-from deploy.onnx_policy import (  # the reader owns the model format
+from deploy.policy.onnx_policy import (
     ACTION_OUTPUT,
     FORMAT,
     FORMAT_VERSION,
@@ -38,7 +38,7 @@ from deploy.onnx_policy import (  # the reader owns the model format
     P_TERM_OUTPUT,
     SUBTASK_INPUT,
 )
-from deploy.uncertainty import crop_features
+from deploy.policy.uncertainty import crop_features
 from train.checkpoint import atomic_write_bytes
 from train.dataset import load_demos
 from train.fit import VAL_SAMPLE, load_run, predict

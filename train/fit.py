@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from deploy.preprocess import PreprocessConfig
+from deploy.policy.preprocess import PreprocessConfig
 from train.checkpoint import atomic_write_text, load_checkpoint, read_meta, save_checkpoint
 from train.curves import plot_curves
 from train.dataset import AugmentConfig, Augmenter, DemoData, Split, load_demos, split_episodes

@@ -142,7 +142,7 @@ def fit_uncertainty(
     p_term_gate: float = 0.5,
     subtask_names: tuple[str, ...] = ("pick", "place"),
 ) -> dict[str, Any]:
-    """The thresholds of the safety signal (``deploy.uncertainty``), per subtask.
+    """The thresholds of the safety signal (``deploy.policy.uncertainty``), per subtask.
 
     Disagreement: the ``quantile`` of the score over the held-out frames whose label is not
     terminal. OOD: crop-feature mean and covariance of the training frames, threshold the
@@ -155,7 +155,7 @@ def fit_uncertainty(
         labels_term, subtask, val_features: (N,), (N,), (N, 7) of the held-out frames.
         train_features, train_subtask: (M, 7), (M,) of the training frames.
     """
-    from deploy.uncertainty import disagreement_batch, fit_feature_stats, ood
+    from deploy.policy.uncertainty import disagreement_batch, fit_feature_stats, ood
 
     if not 0.0 < quantile < 1.0:
         raise ValueError(f"quantile must be in (0, 1), got {quantile}")

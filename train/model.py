@@ -16,7 +16,7 @@ never see each other's features. The first convolution is applied
   tensor applied to the same image for all members at the cost of one convolution.
 
 The dense heads are batched matrix products over (subtask, member). The input is the uint8
-NHWC crop from ``deploy.preprocess``; the per-channel normalisation fitted on training crops
+NHWC crop from ``deploy.policy.preprocess``; the per-channel normalisation fitted on training crops
 lives in buffers, so the exported graph needs nothing else.
 """
 

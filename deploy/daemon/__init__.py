@@ -18,9 +18,10 @@ Modules, one job each: ``config`` (``ServeConfig``, the bind rule), ``validate``
 parsing: every failure a 4xx), ``jobs`` (the job slot and its abort), ``http`` (the server and
 handler: backlog, connection cap, request deadline, 405 with Allow), ``server`` (``Daemon``,
 ``serve``: bind first, build the session while /health answers), ``logs`` (JSON lines),
-``args`` (the ``serve`` flags and ``cmd_serve``). The rules and limits: docs/DEPLOY.md.
+``args`` (the ``serve`` flags and ``cmd_serve``), ``session`` (``RobotSession``: the sim or the
+dVRK behind the endpoints, built by ``build_session``). The rules and limits: docs/DEPLOY.md.
 
-The session (``deploy.session.RobotSession``, or a fake in tests) must provide::
+The session (``deploy.daemon.session.RobotSession``, or a fake in tests) must provide::
 
     run_trial(*, seed: int, abort: threading.Event) -> dict
     run_subtask(*, kind: str, peg: int | None, block: int | None, abort: threading.Event) -> dict
@@ -30,6 +31,8 @@ The session (``deploy.session.RobotSession``, or a fake in tests) must provide::
     close() -> None        # optional; called once at shutdown; must leave the robot holding
     check_subtask(*, kind, peg, block) -> None   # optional; raise ValueError to refuse (409,
                                                  # or the exception's ``status``)
+
+May import: core, robot, vision, policy, rig, trials.
 """
 
 from deploy.daemon.args import (

@@ -1,7 +1,7 @@
 """``ivs-deploy serve``: the flags, the configs built from them, and the command.
 
 The only place that knows about flags: it builds a ``ServeConfig`` and a
-``deploy.session.SessionConfig`` and calls ``serve``. Exit codes: 0 clean stop (SIGTERM/SIGINT),
+``deploy.daemon.session.SessionConfig`` and calls ``serve``. Exit codes: 0 clean stop (SIGTERM/SIGINT),
 1 runtime error (port taken, model refused, backend failed; one line on stderr, no traceback),
 2 usage error (argparse, or options that contradict each other).
 """
@@ -17,12 +17,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from deploy.dvrk import add_hardware_args, hardware_config_from_args
-from deploy.session import SessionConfig, build_session
-
 from deploy.daemon.config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
 from deploy.daemon.logs import configure_logging
 from deploy.daemon.server import Session, serve
+from deploy.daemon.session import SessionConfig, build_session
+from deploy.rig.hardware import add_hardware_args, hardware_config_from_args
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +39,7 @@ def add_serve_args(
     ``parser`` is either the CLI's subparsers action (a ``serve`` subcommand is created) or an
     ``ArgumentParser`` (the options are added to it). ``args.func`` is set to ``cmd_serve``,
     which builds the session with ``session_factory(SessionConfig)`` (default:
-    ``deploy.session.build_session``) and runs ``serve``.
+    ``deploy.daemon.session.build_session``) and runs ``serve``.
     """
     if isinstance(parser, argparse._SubParsersAction):
         parser = parser.add_parser(

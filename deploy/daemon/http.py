@@ -27,9 +27,10 @@ import threading
 import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-from deploy.daemon.config import LOOPBACK_NAMES, is_loopback
+from deploy.daemon.config import LOOPBACK_NAMES, ServeConfig, is_loopback
+from deploy.daemon.jobs import JobRunner
 from deploy.daemon.validate import (
     RequestError,
     bool_field,
@@ -40,9 +41,6 @@ from deploy.daemon.validate import (
     validate_subtask,
     validate_trial,
 )
-
-if TYPE_CHECKING:
-    from deploy.daemon.server import Daemon
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +96,24 @@ def allow_for(path: str) -> str:
     if p.startswith("/jobs/"):
         return "GET, HEAD"
     return ROUTES.get(p, ALL_METHODS)
+
+
+class Daemon(Protocol):
+    """What the HTTP layer needs of the daemon (``deploy.daemon.server.Daemon`` is one); the
+    server imports this module, never the other way round."""
+
+    cfg: ServeConfig
+    runner: JobRunner
+
+    def health(self) -> dict[str, Any]: ...
+
+    def status(self) -> dict[str, Any]: ...
+
+    def metrics(self) -> dict[str, Any]: ...
+
+    def count(self, status: int) -> None: ...
+
+    def count_event(self, name: str) -> None: ...
 
 
 class Handler(BaseHTTPRequestHandler):

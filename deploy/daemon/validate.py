@@ -12,9 +12,9 @@ import json
 import re
 from typing import Any
 
-from deploy.coarse import PEGS_MM
+from deploy.core.kit import PEGS_MM
 
-#: The FLS kit: 12 pegs (deploy.coarse.PEGS_MM) and 6 blocks; ids are 0-based.
+#: The FLS kit: 12 pegs (deploy.core.kit.PEGS_MM) and 6 blocks; ids are 0-based.
 KIT_PEGS = len(PEGS_MM)
 KIT_BLOCKS = 6
 MAX_ID_DIGITS = 9  # job ids: 1..999999999, ASCII digits only

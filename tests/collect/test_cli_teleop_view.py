@@ -11,8 +11,6 @@ from collect.cli import main
 from collect.protocol import ProtocolConfig
 from collect.record import SimRecordConfig, check_instrument, record_sim
 
-pytest.importorskip("sim2d")
-
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -86,7 +84,7 @@ def test_dvrk_recorder_reads_a_registration_as_its_camera_map(tmp_path: Path, ca
     import numpy as np
 
     from collect.record import TeleopConfig, _open_camera
-    from deploy.registration import Registration, write_registration
+    from deploy.vision.registration import Registration, write_registration
 
     r2p = np.array([[7.4, -0.1, 48.0], [-0.1, -7.4, 519.0]])
     reg = Registration(r2p, 1.7, 0.23, 20, 80, "2026-01-01T00:00:00+00:00", "dvrk")

@@ -14,12 +14,11 @@ from collect.dvrk_backend import DvrkRecorderConfig
 from collect.protocol import ProtocolConfig
 from collect.record import TeleopConfig, record_teleop
 from collect.store import DemoReader, check_store
-from deploy.kit import PEGS_MM as FLS_PEGS_MM
-
-fake_dvrk = pytest.importorskip("deploy.fake_dvrk")
-from deploy.camera import CameraConfig, PlaybackCamera  # noqa: E402
-from deploy.clock import FakeClock  # noqa: E402
-from deploy.dvrk import DvrkConfig  # noqa: E402
+from deploy.core.clock import FakeClock
+from deploy.core.kit import PEGS_MM as FLS_PEGS_MM
+from deploy.robot import fake_dvrk
+from deploy.robot.dvrk_connection import DvrkConfig
+from deploy.vision.camera import CameraConfig, PlaybackCamera
 
 ORIGIN_M = (0.02, -0.01)
 AFFINE = ((7.5, 0.0, 10.0), (0.0, -7.5, 480.0))
@@ -94,7 +93,7 @@ def test_records_pose_and_frames_without_commanding_the_arm(tmp_path: Path) -> N
 
 def test_missing_dvrk_stack_says_what_to_install(tmp_path: Path) -> None:
     from collect.dvrk_backend import DvrkBackend
-    from deploy.dvrk import DvrkUnavailableError
+    from deploy.robot.dvrk_connection import DvrkUnavailableError
 
     frames = np.zeros((1, 8, 8, 3), np.uint8)
     backend = DvrkBackend(DvrkRecorderConfig(), PlaybackCamera(frames, loop=True))

@@ -10,13 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import sim2d
 from collect.cli import main
 from collect.operators import ScriptedKeys, TerminalKeys
 from collect.protocol import ProtocolConfig, pending, progress_text, trial_seed
 from collect.record import SimRecordConfig, TeleopConfig, record_sim, record_teleop
 from collect.store import DemoReader, check_store
-
-sim2d = pytest.importorskip("sim2d")
 
 
 def test_trials_are_rep_major_and_resume_from_counts() -> None:

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from collect.store import DemoReader, check_store
 from collect.synthetic import synthetic_episode
@@ -71,7 +70,6 @@ def test_sigkill_and_resume(tmp_path: Path) -> None:
 
 def test_sigkill_the_sim_collector_and_resume(tmp_path: Path) -> None:
     """The real collector, killed once mid-session: the resumed store equals an uninterrupted one."""
-    pytest.importorskip("sim2d")
     from collect.protocol import ProtocolConfig
     from collect.record import SimRecordConfig, record_sim
 

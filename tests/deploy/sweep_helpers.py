@@ -5,8 +5,9 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from deploy.sweep import SweepConfig, SweepResult, run_sweep
-from deploy.sweep_spec import parse_spec
+from deploy.sweeps.chunks import SweepResult
+from deploy.sweeps.spec import parse_spec
+from deploy.sweeps.sweep import SweepConfig, run_sweep
 
 # Six quick UNCAL trials (about 1 s each): two shipped instruments and one drawn instrument.
 SMALL = """

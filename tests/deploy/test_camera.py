@@ -11,7 +11,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from deploy.camera import (
+from deploy.core.clock import FakeClock
+from deploy.core.interfaces import Camera, Frame, Pose
+from deploy.policy.onnx_policy import vote
+from deploy.policy.servo import ServoConfig, run_correction
+from deploy.vision.camera import (
     AffineMapping,
     CameraConfig,
     CameraError,
@@ -22,10 +26,6 @@ from deploy.camera import (
     image_msg_to_rgb,
     load_camera_config,
 )
-from deploy.clock import FakeClock
-from deploy.interfaces import Camera, Frame, Pose
-from deploy.onnx_policy import vote
-from deploy.servo import ServoConfig, run_correction
 
 AFFINE = ((7.4, 0.3, 12.0), (-0.2, 7.6, 40.0))
 
@@ -278,7 +278,7 @@ def test_ros_camera_callback_and_read() -> None:
 
 
 def test_one_camera_spec_opens_every_kind() -> None:
-    from deploy.camera import CameraSpec, OpenCVCamera, RosImageCamera, open_camera
+    from deploy.vision.camera import CameraSpec, OpenCVCamera, RosImageCamera, open_camera
 
     assert CameraSpec.parse("opencv:0") == CameraSpec("opencv", "0")
     assert str(CameraSpec.parse("ros:/camera/image_raw")) == "ros:/camera/image_raw"

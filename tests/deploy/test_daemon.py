@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deploy.clock import WallClock
+from deploy.core.clock import WallClock
+from deploy.core.interfaces import Frame, Pose
 from deploy.daemon import (
     KIT_BLOCKS,
     KIT_PEGS,
@@ -35,10 +36,9 @@ from deploy.daemon import (
     read_token,
     serve_config_from_args,
 )
-from deploy.interfaces import Frame, Pose
-from deploy.onnx_policy import vote
-from deploy.servo import ServoConfig, run_correction
-from deploy.session import SessionConfig, SubtaskRefused
+from deploy.daemon.session import SessionConfig, SubtaskRefused
+from deploy.policy.onnx_policy import vote
+from deploy.policy.servo import ServoConfig, run_correction
 
 TOKEN = "s3cret-token-0123456789"
 

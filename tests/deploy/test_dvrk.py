@@ -11,19 +11,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deploy.clock import FakeClock
-from deploy.dvrk import (
+from deploy.core.clock import FakeClock
+from deploy.core.interfaces import Pose, Robot
+from deploy.policy.onnx_policy import vote
+from deploy.policy.servo import ServoConfig, run_correction
+from deploy.robot.dvrk import DvrkRobot
+from deploy.robot.dvrk_connection import (
     DvrkConfig,
     DvrkError,
-    DvrkRobot,
     DvrkUnavailableError,
     PsmMapping,
     import_dvrk_modules,
 )
-from deploy.fake_dvrk import FakeDvrk, Frame, Rotation, Vector
-from deploy.interfaces import Pose, Robot
-from deploy.onnx_policy import vote
-from deploy.servo import ServoConfig, run_correction
+from deploy.robot.fake_dvrk import FakeDvrk, Frame, Rotation, Vector
 
 CONVENTIONS = ["tuple", "bare"]
 CFG = DvrkConfig(origin_m=(-0.05, 0.02), z_travel_m=-0.10, z_grasp_m=-0.115)
@@ -31,7 +31,7 @@ CFG = DvrkConfig(origin_m=(-0.05, 0.02), z_travel_m=-0.10, z_grasp_m=-0.115)
 
 def start_frame(cfg: DvrkConfig = CFG, x=50.0, y=30.0, roll=0.0) -> Frame:
     """The PSM frame of a robot-frame pose at travel height (built with the fake PyKDL)."""
-    import deploy.fake_dvrk as kdl
+    import deploy.robot.fake_dvrk as kdl
 
     return PsmMapping(cfg, kdl).to_psm(x, y, roll, cfg.z_travel_m)
 
@@ -255,7 +255,7 @@ def test_threaded_interpolator_in_real_time() -> None:
     roll_offset=st.floats(-0.5, 0.5),
 )
 def test_mapping_round_trip(x, y, roll, angle, mirror, ox, oy, tool_yaw, roll_offset) -> None:
-    import deploy.fake_dvrk as kdl
+    import deploy.robot.fake_dvrk as kdl
 
     c, s = math.cos(angle), math.sin(angle)
     axes = ((c, -s), (s, c)) if not mirror else ((c, s), (s, -c))
@@ -275,7 +275,7 @@ def test_mapping_round_trip(x, y, roll, angle, mirror, ox, oy, tool_yaw, roll_of
 
 
 def test_mapping_units_and_axes() -> None:
-    import deploy.fake_dvrk as kdl
+    import deploy.robot.fake_dvrk as kdl
 
     cfg = DvrkConfig(origin_m=(0.1, 0.2), axes=((0.0, -1.0), (1.0, 0.0)))
     f = PsmMapping(cfg, kdl).to_psm(10.0, 0.0, 0.0, -0.1)  # robot +x is PSM +y
@@ -311,7 +311,7 @@ class StepClock(FakeClock):
 
 @pytest.mark.parametrize("convention", CONVENTIONS)
 def test_correction_loop_drives_the_adapter(convention: str) -> None:
-    from deploy.interfaces import Frame as CamFrame
+    from deploy.core.interfaces import Frame as CamFrame
 
     clock = StepClock(5.0)
     fake = FakeDvrk(
@@ -359,7 +359,7 @@ def test_correction_loop_drives_the_adapter(convention: str) -> None:
 
 
 def test_load_dvrk_config(tmp_path) -> None:
-    from deploy.dvrk import load_dvrk_config
+    from deploy.robot.dvrk_connection import load_dvrk_config
 
     p = tmp_path / "psm.toml"
     p.write_text(
@@ -379,13 +379,13 @@ def test_load_dvrk_config(tmp_path) -> None:
 def test_hardware_config_from_args_uses_the_one_camera_spec(tmp_path) -> None:
     import argparse
 
-    from deploy.camera import OpenCVCamera, PlaybackCamera, RosImageCamera
-    from deploy.dvrk import (
+    from deploy.rig.hardware import (
         HardwareConfig,
         add_hardware_args,
         build_hardware,
         hardware_config_from_args,
     )
+    from deploy.vision.camera import OpenCVCamera, PlaybackCamera, RosImageCamera
 
     parser = add_hardware_args(argparse.ArgumentParser())
     robot, cam = build_hardware(hardware_config_from_args(parser.parse_args(["--arm", "PSM3"])))

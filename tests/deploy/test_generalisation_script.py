@@ -7,10 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
-pytest.importorskip("sim2d")
-
 ROOT = Path(__file__).resolve().parents[2]
 
 

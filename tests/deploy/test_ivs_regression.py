@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.eval import EvalConfig, evaluate
+from deploy.trials.eval import EvalConfig, evaluate
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 MODEL = ASSETS / "regress_A_k4.onnx"
@@ -25,7 +25,7 @@ SEED = 90000  # regression seeds: never used for tuning
 
 def reference_crops() -> np.ndarray:
     """Crops of scenes the current simulator renders at fixed seeds (pick and place views)."""
-    from deploy.preprocess import PreprocessConfig, preprocess
+    from deploy.policy.preprocess import PreprocessConfig, preprocess
     from sim2d import PegWorld, Pose
 
     crops = []
@@ -46,7 +46,7 @@ def crops_digest(crops: np.ndarray) -> str:
 
 
 def test_committed_model_matches_current_simulator_and_code():
-    from deploy.onnx_policy import OnnxEnsemble
+    from deploy.policy.onnx_policy import OnnxEnsemble
 
     side = json.loads(SIDECAR.read_text())
     crops = reference_crops()

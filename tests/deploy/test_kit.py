@@ -6,8 +6,8 @@ import numpy as np
 
 import collect.dvrk_backend
 import collect.protocol
-import deploy.coarse
-from deploy import kit
+import deploy.policy.coarse
+from deploy.core import kit
 from sim2d import geometry
 
 
@@ -23,7 +23,7 @@ def test_simulator_copy_agrees_with_deploy_kit() -> None:
 
 
 def test_deploy_and_collect_use_the_one_table() -> None:
-    assert deploy.coarse.PEGS_MM is kit.PEGS_MM
+    assert deploy.core.kit.PEGS_MM is kit.PEGS_MM
     assert collect.protocol.N_PEGS == kit.N_PEGS
     recorder_pegs = np.array(collect.dvrk_backend.DvrkRecorderConfig().pegs_mm)
     np.testing.assert_array_equal(recorder_pegs, kit.PEGS_MM)

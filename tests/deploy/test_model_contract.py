@@ -15,7 +15,8 @@ onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 from deploy.daemon.probe import MODEL_EDITS  # noqa: E402
-from deploy.onnx_policy import (  # noqa: E402
+from deploy.daemon.session import check_pace  # noqa: E402
+from deploy.policy.onnx_policy import (  # noqa: E402
     MAX_LAMBDA_MM,
     MAX_RATE_HZ,
     MAX_SPEED_MM_S,
@@ -26,8 +27,7 @@ from deploy.onnx_policy import (  # noqa: E402
     OnnxEnsemble,
     read_model_file,
 )
-from deploy.servo import ServoConfig  # noqa: E402
-from deploy.session import check_pace  # noqa: E402
+from deploy.policy.servo import ServoConfig  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,23 @@ ROOT = Path(__file__).resolve().parents[2]
 BLOCKED = ("torch", "train", "onnx")  # onnx (the builder) is a train dependency; onnxruntime is not
 
 
+def deploy_sources() -> list[Path]:
+    """Every module of deploy, in every sub-package (``__init__`` files included)."""
+    return sorted((ROOT / "deploy").rglob("*.py"))
+
+
 def deploy_modules() -> list[str]:
-    return sorted(
-        f"deploy.{p.stem}" for p in (ROOT / "deploy").glob("*.py") if p.stem != "__init__"
-    )
+    names = []
+    for p in deploy_sources():
+        parts = p.relative_to(ROOT).with_suffix("").parts
+        names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    return sorted(names)
+
+
+def test_the_module_list_covers_the_sub_packages() -> None:
+    mods = deploy_modules()
+    assert {"deploy.daemon.probe", "deploy.policy.servo", "deploy.robot.dvrk"} <= set(mods)
+    assert len(mods) > 50
 
 
 def test_every_deploy_module_imports_without_torch_or_train() -> None:
@@ -59,9 +72,10 @@ def test_every_deploy_module_imports_without_torch_or_train() -> None:
 
 
 def test_no_torch_or_train_import_anywhere_in_deploy_source() -> None:
-    """Also catches imports inside functions, which an import test never executes."""
+    """Also catches imports inside functions, which an import test never executes, and onnx
+    (the graph builder; the robot PC has onnxruntime only)."""
     offenders = []
-    for path in sorted((ROOT / "deploy").glob("*.py")):
+    for path in deploy_sources():
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in ast.walk(tree):
             names: list[str] = []
@@ -70,13 +84,10 @@ def test_no_torch_or_train_import_anywhere_in_deploy_source() -> None:
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 names = [node.module]
             for name in names:
-                if name.split(".")[0] in ("torch", "train"):
-                    offenders.append(f"{path.name}:{node.lineno} imports {name}")
+                if name.split(".")[0] in BLOCKED:
+                    offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {name}")
             if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "import_module":
                 arg = node.args[0] if node.args else None
-                if isinstance(arg, ast.Constant) and str(arg.value).split(".")[0] in (
-                    "torch",
-                    "train",
-                ):
-                    offenders.append(f"{path.name}:{node.lineno} imports {arg.value}")
+                if isinstance(arg, ast.Constant) and str(arg.value).split(".")[0] in BLOCKED:
+                    offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {arg.value}")
     assert offenders == []

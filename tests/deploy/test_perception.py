@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deploy import kit
-from deploy.perception import (
+from deploy.core import kit
+from deploy.vision.perception import (
     BlockTracker,
     BoardNotFound,
     FitResidualTooHigh,
@@ -198,9 +198,9 @@ def test_a_block_hidden_under_a_held_block_is_occluded_not_gone() -> None:
 
 
 def test_vision_perception_through_a_trial() -> None:
-    from deploy.coarse import CoarsePolicy
-    from deploy.sim_backend import SimSession
-    from deploy.trial import run_trial
+    from deploy.policy.coarse import CoarsePolicy
+    from deploy.rig.sim import SimSession
+    from deploy.trials.trial import run_trial
 
     s = SimSession.make("ideal", 3001, render=False, perception="vision", camera="mount_right")
     judge, seen = s.world.judge, []

@@ -1,4 +1,4 @@
-"""deploy/preprocess.py: the crop + colour crop shared by train and deploy."""
+"""deploy/policy/preprocess.py: the crop + colour crop shared by train and deploy."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deploy.preprocess import PreprocessConfig, crop_origin, preprocess, red_mask
+from deploy.policy.preprocess import PreprocessConfig, crop_origin, preprocess, red_mask
 
 RED = (168, 38, 36)  # the renderer's board colour
 GREY = (150, 152, 158)  # the renderer's shaft colour
@@ -102,7 +102,8 @@ def test_colour_crop_removes_far_red_and_keeps_the_tool() -> None:
 
 def test_thresholds_separate_the_renderers_red_from_grey() -> None:
     """Under the sim2d renderer's random looks, scene colours are red and tool colours are not."""
-    render = pytest.importorskip("sim2d.render")
+    from sim2d import render
+
     cfg = PreprocessConfig()
     reds = [render.BOARD, render.PEG_TOP, render.PEG_RIM, render.BLOCK_TOP]
     reds += [render.BLOCK_RAISED, render.BLOCK_EDGE, render.HOLE, render.BOARD_EDGE]
@@ -174,7 +175,7 @@ def test_fast_enough_for_the_loop() -> None:
 def test_importable_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None; "
-        "import deploy.preprocess as p; import numpy as np; "
+        "import deploy.policy.preprocess as p; import numpy as np; "
         "p.preprocess(np.zeros((20, 20, 3), np.uint8), (10, 10), p.PreprocessConfig(crop_size=8))"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=_repo_root())

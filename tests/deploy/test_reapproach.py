@@ -11,11 +11,11 @@ import pytest
 from test_servo import GOAL, LOOP, START, GoalPolicy, PointRobot, identity_pre
 
 import deploy.cli
-from deploy.clock import FakeClock
+from deploy.core.clock import FakeClock
+from deploy.core.interfaces import Frame
 from deploy.daemon.args import add_serve_args, session_config_from_args
-from deploy.interfaces import Frame
-from deploy.servo import ServoConfig, run_correction
-from deploy.session import SessionConfig, daemon_servo_config
+from deploy.daemon.session import SessionConfig, daemon_servo_config
+from deploy.policy.servo import ServoConfig, run_correction
 from sim2d.render import CameraModel, Look, Renderer
 
 CAM = CameraModel()

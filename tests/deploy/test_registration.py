@@ -8,19 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from deploy.clock import FakeClock
-from deploy.dvrk import DvrkConfig, DvrkRobot, PsmMapping
-from deploy.fake_dvrk import FakeDvrk
-from deploy.registration import (
-    BallDetector,
-    RegistrationConfig,
-    RegistrationError,
-    Rig,
-    fit_samples,
-    load_registration,
-    register,
-)
-from deploy.registration_fit import (
+from deploy.core.clock import FakeClock
+from deploy.rig.register import BallDetector, RegistrationConfig, Rig, fit_samples, register
+from deploy.robot.dvrk import DvrkRobot
+from deploy.robot.dvrk_connection import DvrkConfig, PsmMapping
+from deploy.robot.fake_dvrk import FakeDvrk
+from deploy.vision.registration import RegistrationError, load_registration
+from deploy.vision.registration_fit import (
     DegenerateFit,
     apply_affine,
     backproject,
@@ -140,7 +134,7 @@ def test_config_and_fit_refusals() -> None:
 
 # --- the sim ------------------------------------------------------------------------------------
 def test_sim_marker_offset_agrees_with_the_renderer() -> None:
-    from deploy.registration import SIM_MARKER_OFFSET_MM
+    from deploy.rig.register import SIM_MARKER_OFFSET_MM
     from sim2d.render import Fiducial
 
     assert np.allclose(SIM_MARKER_OFFSET_MM, Fiducial().offset_mm(), atol=1e-12)
@@ -178,7 +172,7 @@ DCFG = DvrkConfig(origin_m=(-0.05, 0.02), z_travel_m=-0.10, z_grasp_m=-0.115)
 
 
 def dvrk_rig(offset=(0.0, 0.0), pinhole=None) -> tuple[Rig, DvrkRobot, FakeDvrk]:
-    import deploy.fake_dvrk as kdl
+    import deploy.robot.fake_dvrk as kdl
 
     clock = FakeClock(10.0)
     fake = FakeDvrk(
@@ -264,8 +258,8 @@ def test_cli_register_and_perceive(tmp_path) -> None:
     assert len(found["pegs_seen"]) == 12 and len(found["blocks"]) == 6
     assert cv2.imread(str(out)).shape == (544, 832, 3)
     # eval takes the registration's board_to_px as the vision prior, and only with vision
-    from deploy.eval import EvalConfig, _registered_prior
-    from deploy.sim_backend import SimSession
+    from deploy.rig.sim import SimSession
+    from deploy.trials.eval import EvalConfig, _registered_prior
 
     prior = _registered_prior(EvalConfig(perception="vision", registration=str(reg)))
     assert np.allclose(prior, load_registration(reg).board_to_px)
@@ -288,7 +282,7 @@ def test_fit_samples_adds_the_3d_camera_pose_when_depth_is_given() -> None:
 
 
 def test_a_move_that_never_finishes_stops_the_run_and_holds() -> None:
-    from deploy.interfaces import Pose
+    from deploy.core.interfaces import Pose
 
     class Stuck:
         held = 0
@@ -328,9 +322,9 @@ def test_register_over_fake_dvrk_with_an_rgbd_camera_fits_the_3d_pose() -> None:
 
 def test_perceive_on_the_dvrk_backend_reads_one_rgbd_frame(tmp_path) -> None:
     import sim2d
-    from deploy.overlay import PerceiveConfig, perceive_overlay
-    from deploy.registration import Registration, write_registration
-    from deploy.sim_dvrk import SimRgbdCamera
+    from deploy.rig.sim_dvrk import SimRgbdCamera
+    from deploy.vision.overlay import PerceiveConfig, perceive_overlay
+    from deploy.vision.registration import Registration, write_registration
 
     world = sim2d.PegWorld("A", seed=3, camera="mount_right", depth=True)
     world.stage.teleport_tool(sim2d.Pose(50.7, 72.0))

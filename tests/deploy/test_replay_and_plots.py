@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from deploy.cli import main
-from deploy.stats import format_rate, wilson_interval
+from deploy.trials.stats import format_rate, wilson_interval
 
 SEED = 60000
 

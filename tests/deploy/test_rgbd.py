@@ -7,9 +7,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from deploy.camera import CameraError
-from deploy.registration_fit import project
-from deploy.rgbd import (
+from deploy.vision.camera import CameraError
+from deploy.vision.registration_fit import project
+from deploy.vision.rgbd import (
     RealSenseCamera,
     RgbdFrame,
     RosRgbdCamera,
@@ -72,7 +72,7 @@ def test_ros_reader_pairs_colour_depth_and_info_by_stamp() -> None:
 
 
 def test_ros_reader_without_ros_says_what_to_install(monkeypatch) -> None:
-    import deploy.rgbd as rgbd
+    import deploy.vision.rgbd as rgbd
 
     real = rgbd.importlib.import_module
 
@@ -175,7 +175,7 @@ def test_zivid_reader_against_a_fake() -> None:
 
 def test_height_image_from_depth_and_camera_pose() -> None:
     k = (500.0, 500.0, W / 2, H / 2)
-    from deploy.rgbd import Intrinsics
+    from deploy.vision.rgbd import Intrinsics
 
     # camera 400 mm above the board looking straight down (camera z = -board z)
     r = np.diag([1.0, -1.0, -1.0])

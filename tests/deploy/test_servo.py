@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deploy.clock import FakeClock
-from deploy.interfaces import Frame, Pose
-from deploy.onnx_policy import EnsembleOutput, vote
-from deploy.servo import (
+from deploy.core.clock import FakeClock
+from deploy.core.interfaces import Frame, Pose
+from deploy.policy.onnx_policy import EnsembleOutput, vote
+from deploy.policy.servo import (
     ServoConfig,
     VisualServo,
     check_preprocess,
@@ -403,7 +403,7 @@ def test_overruns_counted_and_deadlines_skipped() -> None:
 
 
 def test_shared_timer_accumulates() -> None:
-    from deploy.timing import CycleTimer
+    from deploy.core.timing import CycleTimer
 
     shared = CycleTimer()
     for _ in range(2):
@@ -479,7 +479,7 @@ def test_preprocess_from_model_metadata_and_size_check() -> None:
     pytest.importorskip("cv2")
     pol = _SizedPolicy()
     servo = VisualServo(pol, clock=FakeClock())
-    servo.check((600, 960, 3))  # the shared deploy.preprocess makes 150x150 crops
+    servo.check((600, 960, 3))  # the shared deploy.policy.preprocess makes 150x150 crops
     crop = servo.preprocess(np.zeros((600, 960, 3), np.uint8), np.array([480.0, 300.0]))
     assert crop.shape == (150, 150, 3) and crop.dtype == np.uint8
     small = preprocess_from_config({**pol.preprocess_config, "crop_size": 64})
@@ -558,8 +558,8 @@ def dither_policy(amplitude: float = 1.0) -> GoalPolicy:
 
 
 def test_a_correction_dithering_in_place_ends_settled_and_completes() -> None:
-    from deploy.servo import OUTCOMES
-    from deploy.trial import COMPLETES_AFTER
+    from deploy.policy.servo import OUTCOMES
+    from deploy.trials.trial import COMPLETES_AFTER
 
     clock, robot, cam = setup()
     res = correct(robot, cam, dither_policy(), clock, "place", settle_s=1.0, settle_mm=1.0)

@@ -14,16 +14,16 @@ onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 from onnx import TensorProto, helper  # noqa: E402
 
-from deploy.clock import FakeClock  # noqa: E402
-from deploy.interfaces import Frame, Pose  # noqa: E402
-from deploy.onnx_policy import (  # noqa: E402
+from deploy.core.clock import FakeClock  # noqa: E402
+from deploy.core.interfaces import Frame, Pose  # noqa: E402
+from deploy.policy.onnx_policy import (  # noqa: E402
     ModelContractError,
     OnnxEnsemble,
     default_kappa,
     parse_metadata,
     vote,
 )
-from deploy.servo import ServoConfig, run_correction  # noqa: E402
+from deploy.policy.servo import ServoConfig, run_correction  # noqa: E402
 
 S = 16  # crop size of the toy models
 

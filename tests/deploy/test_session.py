@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from test_servo_onnx_policy import build_model, metadata
 
-from deploy.preprocess import PreprocessConfig
-from deploy.session import SessionConfig, SubtaskRefused, build_session
+from deploy.daemon.session import SessionConfig, SubtaskRefused, build_session
+from deploy.policy.preprocess import PreprocessConfig
 
 
 def _args(model, **over):

@@ -18,14 +18,15 @@ import numpy as np
 import pytest
 
 from deploy.daemon import Daemon, ServeConfig, session_config_from_args
-from deploy.onnx_policy import OnnxEnsemble
-from deploy.perception import VisionObservation
-from deploy.registration import RegistrationConfig, load_registration, register
-from deploy.rgbd import RgbdFrame, RgbdHeightCamera
-from deploy.session import dvrk_session
-from deploy.sim_dvrk import registration_rig, sim_dvrk_rig
-from deploy.trial import pick
-from deploy.vision_trial import map_pose
+from deploy.daemon.session import dvrk_session
+from deploy.policy.onnx_policy import OnnxEnsemble
+from deploy.rig.register import RegistrationConfig, register
+from deploy.rig.sim_dvrk import registration_rig, sim_dvrk_rig
+from deploy.trials.trial import pick
+from deploy.trials.vision_trial import map_pose
+from deploy.vision.perception import VisionObservation
+from deploy.vision.registration import load_registration
+from deploy.vision.rgbd import RgbdFrame, RgbdHeightCamera
 
 FRAME_ERROR_MM = (1.5, -1.0)
 
@@ -190,8 +191,8 @@ def test_map_pose_turns_yaw_with_the_frame() -> None:
 def test_serve_reads_the_registration(setup) -> None:
     import argparse
 
-    from deploy.camera import load_camera_config
     from deploy.daemon import add_serve_args
+    from deploy.vision.camera import load_camera_config
 
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers()

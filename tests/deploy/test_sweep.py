@@ -15,7 +15,7 @@ from pathlib import Path
 import onnx
 from sweep_helpers import SMALL, SMALL_TRIALS, outcomes, stored_seeds, sweep
 
-from deploy.eval import EvalConfig, evaluate
+from deploy.trials.eval import EvalConfig, evaluate
 
 
 def test_cells_are_evals_summaries_and_tables_are_tidy(sweep_local_run: Path) -> None:

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from deploy import cli
-from deploy.sweep import plan
-from deploy.sweep_spec import SpecError, expand, load_spec, parse_spec
+from deploy.sweeps.spec import SpecError, expand, load_spec, parse_spec
+from deploy.sweeps.sweep import plan
 
 HEAD = "[sweep]\ntrials = 2\nseed = 3000\n"
 UNCAL = '[[grid]]\nname = "g"\npolicy = "uncal"\ninstrument = "A"\n'
@@ -110,7 +110,7 @@ def test_cli_refuses_a_bad_spec_in_one_line(tmp_path: Path, capsys) -> None:
 def test_ray_engine_without_ray_says_what_to_install(monkeypatch, tmp_path: Path, capsys) -> None:
     import sys
 
-    from deploy.sweep_ray import import_ray
+    from deploy.sweeps.ray_engine import import_ray
 
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(ImportError, match=r"pip install 'ivs\[ray\]'"):

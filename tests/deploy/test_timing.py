@@ -6,8 +6,8 @@ import logging
 
 import pytest
 
-from deploy.clock import FakeClock
-from deploy.timing import SECTIONS, CycleTimer, Rate
+from deploy.core.clock import FakeClock
+from deploy.core.timing import SECTIONS, CycleTimer, Rate
 
 
 class Ticker:
@@ -97,6 +97,6 @@ def test_section_recorded_even_on_error(caplog: pytest.LogCaptureFixture) -> Non
         tick.t += 0.004
         raise RuntimeError("camera")
     assert timer.samples("capture") == pytest.approx([0.004])
-    with caplog.at_level(logging.INFO, logger="deploy.timing"):
+    with caplog.at_level(logging.INFO, logger="deploy.core.timing"):
         timer.log_summary("test")
     assert "capture" in caplog.text

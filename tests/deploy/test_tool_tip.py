@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import sim2d
-from deploy.tool_tip import ToolTipConfig, locate_tool_tip
+from deploy.vision.tool_tip import ToolTipConfig, locate_tool_tip
 from sim2d.world import Pose, Stage
 
 PX_PER_MM = 7.5

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from deploy.cli import main as deploy_main
-from deploy.eval import EvalConfig, evaluate
+from deploy.trials.eval import EvalConfig, evaluate
 
 FIELDS = [
     "policy",
@@ -93,9 +93,9 @@ def test_unknown_instrument_is_a_clear_error(bad, capsys):
 
 
 def test_a_faulted_correction_never_completes_blind():
-    from deploy.coarse import CoarsePolicy
-    from deploy.sim_backend import SimSession
-    from deploy.trial import run_transfer
+    from deploy.policy.coarse import CoarsePolicy
+    from deploy.rig.sim import SimSession
+    from deploy.trials.trial import run_transfer
 
     s = SimSession.make("ideal", 4, render=False)
     coarse = CoarsePolicy(s.robot, s.clock)

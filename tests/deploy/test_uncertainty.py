@@ -10,19 +10,19 @@ import numpy as np
 import onnx
 import pytest
 
-from deploy.clock import FakeClock
-from deploy.eval import uncertainty_stats
-from deploy.interfaces import Frame, Pose
-from deploy.onnx_policy import (
+from deploy.core.clock import FakeClock
+from deploy.core.interfaces import Frame, Pose
+from deploy.policy.onnx_policy import (
     EnsembleOutput,
     ModelContractError,
     OnnxEnsemble,
     parse_metadata,
     vote,
 )
-from deploy.servo import OUTCOMES, ServoConfig, run_correction
-from deploy.trial import SubtaskRecord, TransferRecord, TrialResult
-from deploy.uncertainty import N_FEATURES, crop_features, disagreement
+from deploy.policy.servo import OUTCOMES, ServoConfig, run_correction
+from deploy.policy.uncertainty import N_FEATURES, crop_features, disagreement
+from deploy.trials.eval import uncertainty_stats
+from deploy.trials.trial import SubtaskRecord, TransferRecord, TrialResult
 
 ASSET = "regress_A_k4.onnx"
 
@@ -243,9 +243,9 @@ def test_servo_config_validates_the_mode() -> None:
 # --- the trial runner -------------------------------------------------------------------------
 @pytest.mark.parametrize("status", ["uncertain", "something new"])
 def test_trial_runner_does_not_complete_after_uncertain(status: str) -> None:
-    from deploy.coarse import CoarsePolicy
-    from deploy.sim_backend import SimSession
-    from deploy.trial import run_transfer
+    from deploy.policy.coarse import CoarsePolicy
+    from deploy.rig.sim import SimSession
+    from deploy.trials.trial import run_transfer
 
     s = SimSession.make("ideal", 4, render=False)
     coarse = CoarsePolicy(s.robot, s.clock)
@@ -317,7 +317,7 @@ def test_eval_flags_and_table(capsys) -> None:
 
 
 def test_eval_config_validates_the_mode() -> None:
-    from deploy.eval import EvalConfig
+    from deploy.trials.eval import EvalConfig
 
     with pytest.raises(ValueError, match="on_uncertain"):
         EvalConfig(on_uncertain="hlod")

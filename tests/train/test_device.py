@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file
 
 import train.fit
-from deploy.preprocess import PreprocessConfig
+from deploy.policy.preprocess import PreprocessConfig
 from train.checkpoint import load_checkpoint, save_checkpoint
 from train.cli import main
 from train.device import (

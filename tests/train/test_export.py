@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from collect.store import DemoReader
-from deploy.preprocess import PreprocessConfig, preprocess
+from deploy.policy.preprocess import PreprocessConfig, preprocess
 from train.cli import main
 from train.export import ExportError, export
 from train.fit import FitConfig, fit, load_run
@@ -155,7 +155,8 @@ def test_train_and_deploy_preprocess_identically(run: tuple[Path, Path], onnx_pa
 
 
 def test_deploy_loads_the_exported_file(onnx_path: Path) -> None:
-    onnx_policy = pytest.importorskip("deploy.onnx_policy")
+    from deploy.policy import onnx_policy
+
     ens = onnx_policy.OnnxEnsemble(onnx_path)
     crop = np.zeros((32, 32, 3), np.uint8)
     out = ens.query(crop, "place")
@@ -165,7 +166,7 @@ def test_deploy_loads_the_exported_file(onnx_path: Path) -> None:
 def test_uncertainty_block_is_fitted_on_held_out_episodes(
     run: tuple[Path, Path], onnx_path: Path
 ) -> None:
-    from deploy.onnx_policy import OnnxEnsemble
+    from deploy.policy.onnx_policy import OnnxEnsemble
 
     store, run_dir = run
     md = _meta(onnx_path)

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 
 from collect.store import DemoReader
-from deploy.preprocess import PreprocessConfig, preprocess
+from deploy.policy.preprocess import PreprocessConfig, preprocess
 from train.cli import main
 from train.dataset import AugmentConfig, Augmenter, DemoData, load_demos, split_episodes
 from train.fit import CHECKPOINT, FitConfig, fit, load_run

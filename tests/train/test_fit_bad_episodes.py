@@ -13,7 +13,7 @@ import zarr
 
 from collect.schema import EpisodeError
 from collect.store import DemoReader
-from deploy.preprocess import PreprocessConfig
+from deploy.policy.preprocess import PreprocessConfig
 from train.dataset import load_demos
 from train.fit import FitConfig, fit
 from train.model import ModelConfig

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.uncertainty import N_FEATURES, disagreement_batch
+from deploy.policy.uncertainty import N_FEATURES, disagreement_batch
 from train.metrics import fit_uncertainty
 
 
