@@ -1,0 +1,64 @@
+"""deploy.core.files: only regular files are read, with a size cap, and nothing blocks."""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import pytest
+
+from deploy.core.files import FileTooLarge, NotARegularFile, read_regular, read_regular_text
+
+
+def test_a_regular_file_reads(tmp_path: Path) -> None:
+    p = tmp_path / "a.toml"
+    p.write_text("x = 1\n")
+    assert read_regular_text(p) == "x = 1\n"
+
+
+def test_a_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
+    fifo = tmp_path / "cfg.toml"
+    os.mkfifo(fifo)
+    done = threading.Event()
+    err: list[BaseException] = []
+
+    def go() -> None:
+        try:
+            read_regular(fifo)
+        except OSError as e:
+            err.append(e)
+        done.set()
+
+    threading.Thread(target=go, daemon=True).start()
+    assert done.wait(5.0), "reading a FIFO blocked"
+    assert isinstance(err[0], NotARegularFile) and "a FIFO" in str(err[0])
+    assert str(fifo) in str(err[0])
+
+
+@pytest.mark.parametrize("path", ["/dev/zero", "/dev/null"])
+def test_devices_are_refused(path: str) -> None:
+    with pytest.raises(NotARegularFile, match="character device"):
+        read_regular(path)
+
+
+def test_a_directory_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(NotARegularFile, match="a directory"):
+        read_regular(tmp_path, what="camera config")
+
+
+def test_the_size_cap(tmp_path: Path) -> None:
+    p = tmp_path / "big.json"
+    p.write_bytes(b" " * 101)
+    assert len(read_regular(p, limit=101)) == 101
+    with pytest.raises(FileTooLarge, match="101 bytes, more than the 100"):
+        read_regular(p, limit=100)
+
+
+def test_missing_and_undecodable_files_name_the_path(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="missing.toml"):
+        read_regular(tmp_path / "missing.toml")
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b"\xff\xfe")
+    with pytest.raises(ValueError, match="bin.toml: the file is not UTF-8"):
+        read_regular_text(p)
