@@ -2,7 +2,9 @@
 
 ``HardwareConfig`` names the parts; ``build_hardware(cfg)`` builds (does not connect) the
 ``deploy.robot.dvrk.DvrkRobot`` and its camera (``deploy.vision.camera.open_camera``, or an RGB-D
-``deploy.vision.rgbd.RgbdHeightCamera`` for an RGB-D spec). ``add_hardware_args`` /
+``deploy.vision.rgbd.RgbdHeightCamera`` for an RGB-D spec). Every file it names is read as
+what it is (``load_dvrk_config``, ``load_camera_config``, ``load_registration``: regular files
+only, each field checked, errors naming the file and the field). ``add_hardware_args`` /
 ``hardware_config_from_args`` are the command-line side, shared by ``ivs-deploy serve`` and
 ``ivs-deploy register``.
 """
@@ -10,13 +12,14 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from deploy.core.interfaces import Camera, Clock
 from deploy.robot.dvrk import DvrkRobot
-from deploy.robot.dvrk_connection import DvrkConfig, dvrk_config_from_dict, load_dvrk_config
+from deploy.robot.dvrk_connection import DvrkConfig, load_dvrk_config
 from deploy.vision.camera import CAMERA_SPEC_HELP, CameraConfig, load_camera_config, open_camera
+from deploy.vision.registration import load_registration
 from deploy.vision.rgbd import RGBD_SPEC_HELP, RgbdHeightCamera, open_rgbd
 
 
@@ -40,12 +43,10 @@ def build_hardware(cfg: HardwareConfig, clock: Clock | None = None) -> tuple[Dvr
     ``deploy.vision.rgbd.RgbdHeightCamera``; the others an RGB camera)."""
     dcfg = load_dvrk_config(cfg.dvrk_config) if cfg.dvrk_config else DvrkConfig()
     if cfg.arm:
-        dcfg = dvrk_config_from_dict(
-            {**{f.name: getattr(dcfg, f.name) for f in fields(dcfg)}, "arm": cfg.arm}
-        )
+        dcfg = replace(dcfg, arm=cfg.arm)  # checked again: DvrkConfigError names the field
     cam_cfg = load_camera_config(cfg.camera_config) if cfg.camera_config else CameraConfig()
-    if cfg.registration is not None:
-        cam_cfg = replace(cam_cfg, affine=load_camera_config(cfg.registration).affine)
+    if cfg.registration is not None:  # a registration file, refused if it is anything else
+        cam_cfg = replace(cam_cfg, affine=load_registration(cfg.registration).robot_to_px)
     reader = open_rgbd(cfg.camera)
     if reader is not None:
         return DvrkRobot(dcfg), RgbdHeightCamera(reader, cam_cfg.affine)

@@ -56,6 +56,7 @@ from deploy.vision.registration_fit import (
     fit_rigid_3d,
     invert_affine,
 )
+from deploy.vision.rgbd import RgbdHeightCamera
 
 log = logging.getLogger(__name__)
 
@@ -364,25 +365,50 @@ def add_board_frame(reg: Registration, height: np.ndarray, prior: np.ndarray) ->
 
 
 # --- backends -----------------------------------------------------------------------------------
+def frame_parts(frame: Any) -> tuple[np.ndarray, Any, Any, Any]:
+    """(rgb, height mm or None, depth mm or None, intrinsics or None) of any camera's frame:
+    a ``deploy.vision.rgbd.HeightFrame`` carries all four, a colour frame the first only."""
+    return (
+        frame.rgb,
+        getattr(frame, "height", None),
+        getattr(frame, "depth_mm", None),
+        getattr(frame, "intrinsics", None),
+    )
+
+
+def camera_rig(
+    robot: Any,
+    camera: Any,
+    sleep: Callable[[float], None],
+    now: Callable[[], float],
+    close: Callable[[], None] = lambda: None,
+    truth: Any = None,
+) -> Rig:
+    """The rig of a robot and a camera (connected): every backend's one way of reading
+    frames, so the depth and intrinsics of an RGB-D camera reach the 3-D fit."""
+    return Rig(
+        robot=robot,
+        read=lambda: frame_parts(camera.read()),
+        sleep=sleep,
+        now=now,
+        prior=getattr(camera, "affine", None),
+        close=close,
+        truth=truth,
+    )
+
+
 def sim_rig(cfg: RegistrationConfig) -> Rig:
-    """The simulator with the ball drawn on the shaft and a height image on every frame."""
+    """The simulator with the ball drawn on the shaft, read as an RGB-D camera (colour, depth
+    along a pinhole's axis, intrinsics) as the dVRK's is."""
     import sim2d
+    from deploy.rig.sim_dvrk import SimRgbdCamera
     from sim2d.render import Fiducial
 
     world = sim2d.PegWorld(cfg.instrument, seed=cfg.seed, camera=cfg.camera, depth=True)
     world.renderer.fiducial = Fiducial()
-
-    def read() -> tuple[np.ndarray, Any, Any, Any]:
-        f = world.camera.read()
-        return f.rgb, f.height, None, None
-
-    return Rig(
-        robot=world.robot,
-        read=read,
-        sleep=lambda dt: world.step_to(world.t + dt),
-        now=lambda: world.t,
-        prior=world.camera.affine,
-        truth=world,
+    camera = RgbdHeightCamera(SimRgbdCamera(world), world.camera.affine)
+    return camera_rig(
+        world.robot, camera, lambda dt: world.step_to(world.t + dt), lambda: world.t, truth=world
     )
 
 
@@ -400,23 +426,13 @@ def dvrk_rig(cfg: RegistrationConfig) -> Rig:
         robot.disconnect()
         raise
 
-    def read() -> tuple[np.ndarray, Any, Any, Any]:
-        f = camera.read()
-        return (
-            f.rgb,
-            getattr(f, "height_mm", None),
-            getattr(f, "depth_mm", None),
-            getattr(f, "intrinsics", None),
-        )
-
     def close() -> None:
         try:
             camera.disconnect()
         finally:
             robot.disconnect()
 
-    prior = getattr(camera, "affine", None)
-    return Rig(robot, read, time.sleep, time.monotonic, prior=prior, close=close)
+    return camera_rig(robot, camera, time.sleep, time.monotonic, close=close)
 
 
 def register(

@@ -58,18 +58,31 @@ class SimJaw:
 
     def _handle(self) -> FakeMoveHandle:
         robot = self._owner.world.robot
-        return FakeMoveHandle(robot.is_busy, self._owner.sleep)
+        return FakeMoveHandle(robot.is_busy, self._owner.sleep, self._owner.time)
+
+    def _dropped(self, name: str) -> FakeMoveHandle | None:
+        if not self._owner._dropped(name):
+            return None
+        return FakeMoveHandle(lambda: True, self._owner.sleep, self._owner.time)
+
+    def freeze(self) -> bool:
+        """The simulated jaws move as one step: nothing to freeze."""
+        return False
 
     def open(self, angle: float = math.radians(60.0)) -> FakeMoveHandle:
-        self._owner._require_ready("jaw.open")
         self._owner._record("jaw.open", angle)
+        dropped = self._dropped("jaw.open")
+        if dropped is not None:
+            return dropped
         self._goal = float(angle)
         self._owner.world.robot.set_jaw(True)
         return self._handle()
 
     def close(self) -> FakeMoveHandle:
-        self._owner._require_ready("jaw.close")
         self._owner._record("jaw.close")
+        dropped = self._dropped("jaw.close")
+        if dropped is not None:
+            return dropped
         self._goal = CLOSED_JAW_RAD
         self._owner.world.robot.set_jaw(False)
         return self._handle()
@@ -115,7 +128,11 @@ class SimPSM(FakePSM):
         r = self.world.robot
         return self._frame(r.commanded_pose()), r.is_busy()
 
+    def _readback(self) -> tuple[Frame, bool]:
+        return self._current()
+
     def measured_cp(self, extra: bool = False) -> Any:
+        self._check_data("measured_cp")
         return self._wrap(self._frame(self.world.robot.encoder_pose()), extra)
 
     def _apply(self, goal: Frame, speed_mm_s: float) -> None:
@@ -130,14 +147,16 @@ class SimPSM(FakePSM):
             r.move_to(pose, speed=speed_mm_s)
 
     def move_cp(self, goal: Frame) -> FakeMoveHandle:
-        self._require_ready("move_cp")
         self._record("move_cp", goal)
+        if self._dropped("move_cp", cartesian=True):
+            return FakeMoveHandle(lambda: True, self.sleep, self.time)
         self._apply(goal, 1e3 * self._owner.move_speed_m_s)
-        return FakeMoveHandle(self.is_busy, self.sleep)
+        return FakeMoveHandle(self.is_busy, self.sleep, self.time)
 
     def servo_cp(self, goal: Frame) -> None:
-        self._require_ready("servo_cp")
         self._record("servo_cp", goal)
+        if self._dropped("servo_cp", cartesian=True):
+            return
         cur, _ = self._current()
         jump = (goal.p - cur.p).Norm()
         self.max_servo_jump_m = max(self.max_servo_jump_m, jump)
@@ -261,16 +280,12 @@ def sim_dvrk_rig(
 
 
 def registration_rig(rig: SimDvrkRig) -> Any:
-    """The ``deploy.rig.register.Rig`` that ``register`` drives on this setup: the adapter,
-    RGB-D frames (colour, height above the fitted board plane, depth, intrinsics) and
+    """The ``deploy.rig.register.Rig`` that ``register`` drives on this setup, built as the
+    dVRK backend builds it (``camera_rig``): the adapter, the RGB-D camera seen through
+    ``RgbdHeightCamera`` (colour, height above the fitted board plane, depth, intrinsics) and
     simulated time; the prior is the camera's nominal mapping (never the true one)."""
-    from deploy.rig.register import Rig
+    from deploy.rig.register import camera_rig
     from deploy.vision.rgbd import RgbdHeightCamera
 
-    heights = RgbdHeightCamera(rig.camera, rig.world.camera.affine)
-
-    def read() -> tuple[np.ndarray, Any, Any, Any]:
-        f = rig.camera.read()
-        return f.rgb, heights.read().height, f.depth_mm, f.intrinsics
-
-    return Rig(rig.robot, read, rig.clock.sleep, rig.clock.now, prior=rig.world.camera.affine)
+    camera = RgbdHeightCamera(rig.camera, rig.world.camera.affine)
+    return camera_rig(rig.robot, camera, rig.clock.sleep, rig.clock.now)

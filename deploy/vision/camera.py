@@ -26,8 +26,9 @@ import importlib
 import json
 import logging
 import math
+import numbers
 import threading
-import tomllib
+from deploy.core.compat import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from deploy.core.clock import WallClock
+from deploy.core.files import read_regular_text
 from deploy.core.interfaces import Clock, Frame
 
 log = logging.getLogger(__name__)
@@ -47,31 +49,95 @@ class CameraError(RuntimeError):
     """No frame could be read (device gone, playback ended, nothing received yet)."""
 
 
+class CameraConfigError(ValueError):
+    """A ``CameraConfig`` field (or camera config file) that cannot be used; the message names
+    the file and the field."""
+
+
+#: the largest magnitude of an affine entry (px per mm, px)
+AFFINE_LIMIT = 1e5
+#: the largest capture side (px), frame rate (Hz) and frame wait (s) a config may ask for
+MAX_SIDE_PX = 16384
+MAX_FPS = 1000.0
+MAX_WAIT_S = 60.0
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _rows(value: Any, n: int, m: int) -> bool:
+    seq = (list, tuple, np.ndarray)
+    return (
+        isinstance(value, seq)
+        and len(value) == n
+        and all(isinstance(r, seq) and len(r) == m for r in value)
+    )
+
+
 @dataclass(frozen=True)
 class CameraConfig:
-    """A camera's world->pixel mapping and capture settings."""
+    """A camera's world->pixel mapping and capture settings. Every field is checked when the
+    config is built (``CameraConfigError`` naming it): of its type (a bool or a string is not a
+    number), finite and inside the range given here."""
 
-    affine: Affine = ((7.5, 0.0, 0.0), (0.0, 7.5, 0.0))  # [u, v] = A @ [x_mm, y_mm, 1]
-    width: int | None = None  # requested capture width (px); None: the device default
-    height: int | None = None  # requested capture height (px)
-    fps: float | None = None  # requested frame rate; also the read() wait (1 / fps)
-    max_wait_s: float = 0.2  # read() waits at most this long for a first / new frame
+    # [u, v] = A @ [x_mm, y_mm, 1]: a 2x3 matrix of numbers, each within +-1e5, whose 2x2 part
+    # has an inverse
+    affine: Affine = ((7.5, 0.0, 0.0), (0.0, 7.5, 0.0))
+    width: int | None = None  # requested capture width: an integer in [1, 16384] px; None: default
+    height: int | None = None  # requested capture height: as width
+    fps: float | None = None  # requested frame rate, (0, 1000] Hz; also the read() wait (1 / fps)
+    max_wait_s: float = 0.2  # read() waits at most this long for a first / new frame: (0, 60] s
 
     def __post_init__(self) -> None:
+        if not _rows(self.affine, 2, 3):
+            raise CameraConfigError(
+                f"CameraConfig.affine must be a finite 2x3 matrix, got {_show(self.affine)}"
+            )
+        if not all(_is_number(v) for row in self.affine for v in row):
+            raise CameraConfigError(
+                f"CameraConfig.affine must be a 2x3 matrix of numbers, got {_show(self.affine)}"
+            )
         a = np.asarray(self.affine, dtype=float)
-        if a.shape != (2, 3) or not np.isfinite(a).all():
-            raise ValueError(f"CameraConfig.affine must be a finite 2x3 matrix, got {self.affine}")
-        if abs(np.linalg.det(a[:, :2])) < 1e-9:
-            raise ValueError("CameraConfig.affine is singular (its 2x2 part has no inverse)")
+        if not np.isfinite(a).all() or np.abs(a).max() > AFFINE_LIMIT:
+            raise CameraConfigError(
+                f"CameraConfig.affine must be a finite 2x3 matrix with entries within "
+                f"+-{AFFINE_LIMIT:g}, got {_show(self.affine)}"
+            )
+        if not abs(np.linalg.det(a[:, :2])) >= 1e-9:
+            raise CameraConfigError("CameraConfig.affine is singular (its 2x2 part has no inverse)")
         object.__setattr__(self, "affine", tuple(tuple(float(v) for v in row) for row in a))
         for name in ("width", "height"):
             v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
-                raise ValueError(f"CameraConfig.{name} must be a positive integer or None")
-        if self.fps is not None and not (math.isfinite(self.fps) and self.fps > 0):
-            raise ValueError("CameraConfig.fps must be positive or None")
-        if not (math.isfinite(self.max_wait_s) and self.max_wait_s > 0):
-            raise ValueError("CameraConfig.max_wait_s must be positive")
+            if v is not None and (
+                isinstance(v, (bool, np.bool_))
+                or not isinstance(v, (int, np.integer))
+                or not 1 <= v <= MAX_SIDE_PX
+            ):
+                raise CameraConfigError(
+                    f"CameraConfig.{name} must be an integer in [1, {MAX_SIDE_PX}] px or None, "
+                    f"got {_show(v)}"
+                )
+            if v is not None:
+                object.__setattr__(self, name, int(v))
+        if self.fps is not None:
+            if not (_is_number(self.fps) and math.isfinite(self.fps) and 0 < self.fps <= MAX_FPS):
+                raise CameraConfigError(
+                    f"CameraConfig.fps must be a number in (0, {MAX_FPS:g}] Hz or None, "
+                    f"got {_show(self.fps)}"
+                )
+            object.__setattr__(self, "fps", float(self.fps))
+        w = self.max_wait_s
+        if not (_is_number(w) and math.isfinite(w) and 0 < w <= MAX_WAIT_S):
+            raise CameraConfigError(
+                f"CameraConfig.max_wait_s must be a number in (0, {MAX_WAIT_S:g}] s, got {_show(w)}"
+            )
+        object.__setattr__(self, "max_wait_s", float(w))
 
     @property
     def frame_wait_s(self) -> float:
@@ -80,27 +146,33 @@ class CameraConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "camera config") -> CameraConfig:
+        if not isinstance(d, dict):
+            raise CameraConfigError(f"{where}: expected a table of CameraConfig fields")
         known = {"affine", "width", "height", "fps", "max_wait_s"}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(known)}")
+            raise CameraConfigError(
+                f"{where}: unknown field(s) {unknown}; allowed: {sorted(known)}"
+            )
         try:
             return cls(**d)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{where}: {e}") from e
+            raise CameraConfigError(f"{where}: {e}") from None
 
 
 def load_camera_config(path: str | Path) -> CameraConfig:
     """Read a ``CameraConfig`` from a TOML or JSON file; errors name the file and the field.
     A registration TOML (a ``[registration]`` table, written by ``ivs-deploy register``) gives
-    its ``robot_to_px`` as the affine."""
+    its ``robot_to_px`` as the affine. A path that is not a regular file (a FIFO, a directory,
+    a device) is refused at once (``OSError`` naming it)."""
     p = Path(path)
-    text = p.read_text()
-    if p.suffix == ".json":
-        d = json.loads(text)
-    else:
-        d = tomllib.loads(text)
-    if "registration" in d:
+    text = read_regular_text(p, what="camera config")
+    try:
+        d = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+    except ValueError as e:  # JSONDecodeError and TOMLDecodeError are ValueErrors
+        kind = "JSON" if p.suffix == ".json" else "TOML"
+        raise CameraConfigError(f"{p}: not valid {kind} ({' '.join(str(e).split())})") from None
+    if isinstance(d, dict) and "registration" in d:
         from deploy.vision.registration import load_registration
 
         return CameraConfig(affine=load_registration(p).robot_to_px)

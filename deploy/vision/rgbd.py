@@ -181,6 +181,10 @@ class HeightFrame:
     t: float
     seq: int
     height: np.ndarray  # float32 (H, W) mm above the board plane, NaN = no return
+    # The depth and intrinsics the height came from: registration back-projects the ball's
+    # pixel through them (the 3-D camera-to-robot fit); None where the source has none.
+    depth_mm: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
 
 
 class RgbdHeightCamera:
@@ -236,7 +240,9 @@ class RgbdHeightCamera:
                 np.float32
             )
         height = f.depth_mm * self._ray_dot + np.float32(self.plane.offset_mm)
-        self._last = HeightFrame(f.rgb, f.t, f.seq, height.astype(np.float32))
+        self._last = HeightFrame(
+            f.rgb, f.t, f.seq, height.astype(np.float32), f.depth_mm, f.intrinsics
+        )
         return self._last
 
 

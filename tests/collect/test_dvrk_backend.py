@@ -35,9 +35,9 @@ class Console:
         if self.calls in self.moves:  # the console's teleop moves the arm (board mm)
             x, y = self.moves[self.calls]
             psm = self.fake.psm
-            f = psm._setpoint
-            psm._setpoint = type(f)(
-                f.M, type(f.p)(ORIGIN_M[0] + 1e-3 * x, ORIGIN_M[1] + 1e-3 * y, f.p[2])
+            f = psm.setpoint_cp()[0]
+            psm.teleop_to(
+                type(f)(f.M, type(f.p)(ORIGIN_M[0] + 1e-3 * x, ORIGIN_M[1] + 1e-3 * y, f.p[2]))
             )
         if not self.keys:
             raise RuntimeError("out of keys")

@@ -123,7 +123,7 @@ def test_playback_at_a_frame_rate_repeats_seq() -> None:
 def test_servo_holds_on_a_slow_playback_camera() -> None:
     """A 5 fps camera under a 10 Hz loop: every other frame is stale and held on."""
     clock = FakeClock(0.0)
-    cam = PlaybackCamera(np.stack([img(0)] * 50), clock=clock, fps=5.0)
+    cam = PlaybackCamera(np.stack([img(i) for i in range(50)]), clock=clock, fps=5.0)  # distinct
     cam.connect()
 
     class Robot:

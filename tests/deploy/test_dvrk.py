@@ -70,7 +70,7 @@ def test_connect_and_read_both_conventions(convention: str) -> None:
     q = robot.joint_positions()
     assert q.shape == (6,) and np.isfinite(q).all()
     robot.disconnect()
-    assert fake.rals[0].is_shutdown
+    assert not fake.rals[0].is_shutdown and fake.rclpy_ok  # ROS is left to the process
     robot.disconnect()  # idempotent
 
 
@@ -133,42 +133,49 @@ def test_small_step_is_interpolated_with_servo_cp(convention: str) -> None:
     assert np.allclose(z, CFG.z_travel_m)  # fixed height
 
 
+def run(clock: FakeClock, robot: DvrkRobot, seconds: float | None = None) -> int:
+    """Step the interpolator at its rate until it is done (or for ``seconds``)."""
+    n, end = 0, None if seconds is None else clock.now() + seconds
+    while robot.servo_step(clock.now()):
+        clock.advance(1 / CFG.servo_hz)
+        n += 1
+        if end is not None and clock.now() >= end:
+            break
+    return n
+
+
 @pytest.mark.parametrize("convention", CONVENTIONS)
-def test_long_move_uses_move_cp_without_waiting(convention: str) -> None:
+def test_long_move_is_a_straight_servo_line_without_waiting(convention: str) -> None:
     clock, fake, robot = make(convention)
     robot.connect()
-    robot.move_to(Pose(80.0, 40.0, 0.5))
-    (cmd,) = fake.psm.commands("move_cp")
-    assert cmd[2].p[2] == pytest.approx(CFG.z_travel_m)
+    robot.move_to(Pose(80.0, 40.0, 0.5), speed=20.0)
     assert robot.is_busy()  # returned at once; the arm is still moving
-    clock.advance(0.2)
+    run(clock, robot, 0.5)
     mid = robot.commanded_pose()
     assert 50.0 < mid.x < 80.0
-    clock.advance(2.0)
-    assert not robot.is_busy()
+    run(clock, robot)
+    assert not robot.is_busy() and fake.psm.commands("move_cp") == []
     end = robot.commanded_pose()
     assert (end.x, end.y, end.roll) == (
         pytest.approx(80.0),
         pytest.approx(40.0),
         pytest.approx(0.5),
     )
+    # every setpoint on the line at the travel height, each a small step from the last
+    sent = np.array([[*e[2].p._v] for e in fake.psm.commands("servo_cp")])
+    assert np.allclose(sent[:, 2], CFG.z_travel_m) and fake.psm.servo_jumps == 0
 
 
 def test_hold_stops_a_running_move() -> None:
     clock, fake, robot = make()
     robot.connect()
-    robot.move_to(Pose(90.0, 30.0, 0.0))
-    clock.advance(0.2)  # 10 mm of 40 at 50 mm/s
+    robot.move_to(Pose(90.0, 30.0, 0.0), speed=20.0)
+    run(clock, robot, 0.5)  # 10 mm of 40 at 20 mm/s
     robot.hold()
     held = robot.commanded_pose()
-    assert not robot.is_busy()
+    assert not robot.is_busy() and not robot.servo_step(clock.now())
     clock.advance(2.0)
-    assert robot.commanded_pose() == held and held.x == pytest.approx(60.0)
-    # hold also cancels a servo interpolation
-    robot.move_to(Pose(held.x + 1.0, held.y, 0.0))
-    robot.servo_step(clock.now())
-    robot.hold()
-    assert not robot.servo_step(clock.now() + 1.0)
+    assert robot.commanded_pose() == held and held.x == pytest.approx(60.0, abs=0.2)
 
 
 def test_workspace_and_move_length_clipped_at_the_actuator() -> None:
@@ -181,9 +188,10 @@ def test_workspace_and_move_length_clipped_at_the_actuator() -> None:
     applied = robot.move_to(Pose(50.0, -99.0, 9.0))  # y clipped to -10, then 20 mm from y = 30
     assert applied.y == pytest.approx(10.0) and applied.roll == pytest.approx(math.pi)
     n = len(fake.psm.log)
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match="non-finite"):  # a DvrkError that is a ValueError
         robot.move_to(Pose(float("nan"), 1.0, 0.0))
-    assert len(fake.psm.log) == n  # nothing sent
+    (held,) = fake.psm.log[n:]  # nothing sent but a hold where the setpoint is
+    assert held[0] == "servo_cp" and math.isfinite(held[2].p[0])
 
 
 def test_interpolation_speed_is_capped() -> None:
@@ -202,13 +210,12 @@ def test_heights_and_jaws() -> None:
     clock, fake, robot = make()
     robot.connect()
     robot.set_height(True)
-    assert robot.is_down()
-    (cmd,) = fake.psm.commands("move_cp")
-    assert cmd[2].p[2] == pytest.approx(CFG.z_grasp_m)
-    clock.advance(1.0)
+    assert robot.is_down() and robot.is_busy()
+    run(clock, robot)
+    z = [e[2].p[2] for e in fake.psm.commands("servo_cp")]
+    assert z[-1] == pytest.approx(CFG.z_grasp_m) and np.all(np.diff(z) <= 1e-12)  # straight down
     robot.move_to(Pose(50.5, 30.0, 0.0))
-    while robot.servo_step(clock.now()):
-        clock.advance(0.005)
+    run(clock, robot)
     assert fake.psm.commands("servo_cp")[-1][2].p[2] == pytest.approx(CFG.z_grasp_m)
     robot.set_jaw(True)
     assert robot.jaw_open() and robot.is_busy()
@@ -218,8 +225,10 @@ def test_heights_and_jaws() -> None:
     assert not robot.is_busy()
     robot.set_jaw(False)
     assert not robot.jaw_open() and fake.psm.commands("jaw.close")
+    run(clock, robot)
     robot.set_height(False)
     assert not robot.is_down()
+    assert fake.psm.commands("move_cp") == []
 
 
 def test_threaded_interpolator_in_real_time() -> None:
@@ -327,7 +336,7 @@ def test_correction_loop_drives_the_adapter(convention: str) -> None:
 
         def read(self):
             Cam.seq += 1
-            return CamFrame(np.zeros((8, 8, 3), np.uint8), clock.now(), Cam.seq)
+            return CamFrame(np.full((8, 8, 3), Cam.seq % 256, np.uint8), clock.now(), Cam.seq)
 
         def world_to_pixel(self, xy):
             return xy

@@ -158,6 +158,9 @@ def test_register_on_sim_matches_the_true_camera_and_round_trips(tmp_path) -> No
     assert reg.points == 12 and reg.samples == 24 and reg.rms_px < 1.0
     assert rms(reg.robot_to_px) < 1.0 and rms(reg.board_to_px) < 1.0
     assert np.allclose(reg.board_to_robot[:, :2], np.eye(2), atol=0.01)
+    # the sim is read as an RGB-D camera, as a real one is: the 3-D camera pose is fitted too
+    # (the ball is not in the height image, so its depth is the surface under it: < 2 mm)
+    assert reg.camera_to_robot is not None and reg.rms_3d_mm < 2.0 and reg.notes == ""
     back = load_registration(out)
     assert np.allclose(back.robot_to_px, reg.robot_to_px) and back.points == 12
     assert np.allclose(back.board_to_robot, reg.board_to_robot) and back.date == reg.date
@@ -217,7 +220,7 @@ def test_register_over_fake_dvrk_recovers_the_camera_map() -> None:
     err = apply_affine(reg.robot_to_px, grid) - apply_affine(A_TRUE, grid)
     assert np.abs(err).max() < 0.15 and reg.rms_px < 0.1
     assert reg.board_to_px is None and "board frame not fitted" in reg.notes
-    assert fake.psm.commands("move_cp") and robot.psm is None  # moved, then disconnected
+    assert fake.psm.commands("servo_cp") and robot.psm is None  # moved, then disconnected
 
 
 def test_register_over_fake_dvrk_stops_and_holds_when_clipped() -> None:
@@ -318,6 +321,23 @@ def test_register_over_fake_dvrk_with_an_rgbd_camera_fits_the_3d_pose() -> None:
     rr, tt = reg.camera_to_robot
     assert np.allclose(rr, r, atol=2e-3) and np.allclose(tt, t, atol=1.0)
     assert reg.rms_3d_mm < 0.1 and "3-D" not in reg.notes
+
+
+def test_the_dvrk_rig_reads_depth_and_intrinsics_through_the_height_camera() -> None:
+    """The production read (``camera_rig``, what ``dvrk_rig`` builds) hands the depth, the
+    intrinsics and the height of an RGB-D camera to the fit, not just its colour."""
+    import sim2d
+    from deploy.rig.register import camera_rig, frame_parts
+    from deploy.rig.sim_dvrk import SimRgbdCamera
+    from deploy.vision.rgbd import RgbdHeightCamera
+
+    world = sim2d.PegWorld("A", seed=3, depth=True)
+    camera = RgbdHeightCamera(SimRgbdCamera(world), world.camera.affine)
+    rgb, height, depth, intr = frame_parts(camera.read())
+    assert rgb.shape == (544, 832, 3) and height.shape == depth.shape == (544, 832)
+    assert intr.width == 832 and np.isfinite(depth).mean() > 0.9
+    rig = camera_rig(world.robot, camera, lambda dt: None, lambda: world.t)
+    assert all(part is not None for part in rig.read()) and rig.prior is not None
 
 
 def test_perceive_on_the_dvrk_backend_reads_one_rgbd_frame(tmp_path) -> None:

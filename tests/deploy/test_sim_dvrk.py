@@ -78,6 +78,9 @@ def _run_job(d: Daemon, path: str, body: dict, timeout_s: float = 240.0) -> dict
 def test_registration_on_the_fake_measures_the_frame(setup) -> None:
     reg, rig = setup["reg"], setup["rig"]
     assert reg.backend == "dvrk" and reg.points == 12 and reg.rms_mm < 0.8
+    # depth reached the fit through the RGB-D camera: the 3-D camera pose and its residual
+    assert reg.camera_to_robot is not None and reg.rms_3d_mm < 2.0, reg.notes
+    assert "3-D" not in reg.notes and "board frame" not in reg.notes
     assert reg.board_to_px is not None and reg.board_residual_mm < 0.1
     assert reg.camera_to_robot is not None and reg.rms_3d_mm < 1.5  # depth + intrinsics: 3-D
     # robot_to_px maps what the encoders say to where the camera sees the tip: the arm's
@@ -153,11 +156,14 @@ def test_a_refused_frame_stops_the_trial_without_motion(setup) -> None:
     good.read()  # fits the board plane
     blind = RgbdHeightCamera(_Blind(rig.camera), reg.robot_to_px, plane=good.plane)
     session = dvrk_session(rig.robot, blind, rig.clock, setup["session"].policy, reg)
-    moves = len(rig.fake.psm.commands("move_cp"))
+    sent = len(rig.fake.psm.commands("servo_cp"))
     before = rig.robot.commanded_pose()
+    where = rig.fake.psm.setpoint_cp()[0].p
     out = session.run_trial(seed=1, abort=threading.Event())
     assert out["status"] == "stopped" and "board" in out["reason"].lower(), out
-    assert len(rig.fake.psm.commands("move_cp")) == moves  # no motion: only holds
+    held = rig.fake.psm.commands("servo_cp")[sent:]  # no motion: only holds where it was
+    assert held and all((c[2].p - where).Norm() < 1e-9 for c in held)
+    assert rig.fake.psm.commands("move_cp") == []
     assert rig.robot.commanded_pose() == before
 
 
