@@ -30,11 +30,11 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from deploy.core.compat import tomllib
 from deploy.policy.servo import ON_UNCERTAIN
 from deploy.trials.eval import EvalConfig
 

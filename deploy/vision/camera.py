@@ -28,7 +28,6 @@ import logging
 import math
 import numbers
 import threading
-from deploy.core.compat import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,8 +36,10 @@ from typing import Any
 import numpy as np
 
 from deploy.core.clock import WallClock
+from deploy.core.compat import tomllib
 from deploy.core.files import read_regular_text
 from deploy.core.interfaces import Clock, Frame
+from deploy.vision.stamps import StampMapper, ros_stamp
 
 log = logging.getLogger(__name__)
 
@@ -244,8 +245,9 @@ class _Newest:
         self._last_read = -1
         self.error: str | None = None
 
-    def put(self, rgb: np.ndarray) -> None:
-        t = self._clock.now()
+    def put(self, rgb: np.ndarray, t: float | None = None) -> None:
+        """A new frame captured at ``t`` on the loop clock (None: now, on arrival)."""
+        t = self._clock.now() if t is None else t
         with self._cond:
             self._seq += 1
             self._frame = Frame(rgb, t, self._seq)
@@ -424,6 +426,7 @@ class RosImageCamera(_CameraBase):
         self.ros = ros
         self.node_name = node_name
         self._newest = _Newest(self.clock, cfg)
+        self._stamps = StampMapper(self.clock.now)
         self._handle: Any = None
         self._shutdown: Callable[[], None] | None = None
 
@@ -456,9 +459,12 @@ class RosImageCamera(_CameraBase):
     def on_image(self, msg: Any) -> None:
         """Subscription callback (public so tests can feed messages)."""
         try:
-            self._newest.put(image_msg_to_rgb(msg))
+            rgb = image_msg_to_rgb(msg)
         except CameraError as e:
             log.error("dropping image from %s: %s", self.topic, e)
+            return
+        stamp = ros_stamp(msg)  # ROS time (the epoch) -> the loop clock
+        self._newest.put(rgb, None if stamp is None else self._stamps.from_epoch(stamp))
 
 
 class PlaybackCamera(_CameraBase):

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import json
 import math
-from deploy.core.compat import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from deploy.core.compat import tomllib
 from deploy.core.files import read_regular_text
 
 VERSION = 1

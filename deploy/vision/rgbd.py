@@ -11,8 +11,9 @@ Each library is imported lazily with an install hint when missing, and each read
 ``module`` argument so tests run it against a fake with the library's API (no hardware).
 
 Frame: ``rgb`` uint8 (H, W, 3); ``depth_mm`` float32 (H, W) along the optical axis, NaN where
-there is no return; ``intrinsics`` (fx, fy, cx, cy px, width, height); ``t`` (s, the sensor's
-stamp where it gives one, else arrival on ``time.monotonic``); ``seq``. ``height_image(frame,
+there is no return; ``intrinsics`` (fx, fy, cx, cy px, width, height); ``t`` (s, the capture time on the loop's
+clock, ``time.monotonic``: the sensor's stamp mapped from its clock domain by
+``deploy.vision.stamps``, else the arrival); ``seq``. ``height_image(frame,
 camera_to_board)`` turns the depth into the board-frame height image ``deploy.vision.perception``
 takes, once a registration has given the camera's pose over the board.
 """
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from deploy.vision.camera import CameraError, RosSubscription, image_msg_to_rgb, ros_subscribe
+from deploy.vision.stamps import StampMapper, realsense_stamp, ros_stamp
 
 log = logging.getLogger(__name__)
 
@@ -90,17 +92,6 @@ def intrinsics_from_camera_info(msg: Any) -> Intrinsics:
     return Intrinsics(
         float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height)
     )
-
-
-def _stamp(msg: Any) -> float | None:
-    st = getattr(getattr(msg, "header", None), "stamp", None)
-    if st is None:
-        return None
-    if hasattr(st, "to_sec"):
-        return float(st.to_sec())
-    if hasattr(st, "nanosec"):
-        return float(st.sec) + 1e-9 * float(st.nanosec)
-    return float(st.secs) + 1e-9 * float(st.nsecs)
 
 
 def height_image(frame: RgbdFrame, camera_to_board: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -259,12 +250,14 @@ class RosRgbdCamera:
         timeout_s: float = 2.0,
         node_name: str = "ivs_rgbd",
         time_fn: Callable[[], float] = time.monotonic,
+        wall_fn: Callable[[], float] = time.time,
     ) -> None:
         if ros not in (None, "ros1", "ros2"):
             raise ValueError("ros must be 'ros1', 'ros2' or None")
         self.topics = (rgb_topic, depth_topic, info_topic)
         self.ros, self.max_skew_s, self.timeout_s = ros, max_skew_s, timeout_s
         self.node_name, self._time = node_name, time_fn
+        self._stamps = StampMapper(time_fn, wall_fn)  # ROS time (epoch) -> the loop clock
         self._lock = threading.Condition()
         self._rgb: tuple[float, np.ndarray] | None = None
         self._depth: tuple[float, np.ndarray] | None = None
@@ -295,9 +288,10 @@ class RosRgbdCamera:
         except CameraError as e:
             log.error("dropping %s message: %s", slot[1:], e)
             return
-        t = _stamp(msg)
+        t = ros_stamp(msg)
+        t = self._time() if t is None else self._stamps.from_epoch(t)
         with self._lock:
-            setattr(self, slot, (self._time() if t is None else t, img))
+            setattr(self, slot, (t, img))
             self._seq += 1
             self._lock.notify_all()
 
@@ -363,6 +357,7 @@ class RealSenseCamera:
         self.size, self.fps, self._module = (int(width), int(height)), int(fps), module
         self._pipe: Any = None
         self._seq = 0
+        self.stamps = StampMapper()  # the frames' timestamp domain -> the loop clock
 
     def connect(self) -> None:
         rs = self._rs = _import("pyrealsense2", REALSENSE_HINT, self._module)
@@ -395,7 +390,7 @@ class RealSenseCamera:
         intr = Intrinsics(
             float(k.fx), float(k.fy), float(k.ppx), float(k.ppy), int(k.width), int(k.height)
         )
-        return RgbdFrame(rgb, d, intr, 1e-3 * float(color.get_timestamp()), self._seq)
+        return RgbdFrame(rgb, d, intr, realsense_stamp(color, self.stamps), self._seq)
 
 
 class ZividCamera:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -55,7 +56,10 @@ def test_depth_encodings_in_mm_with_no_return_as_nan() -> None:
 
 
 def test_ros_reader_pairs_colour_depth_and_info_by_stamp() -> None:
-    cam = RosRgbdCamera("/c", "/d", "/i", timeout_s=0.05)
+    # ROS time is the epoch (10.2 s now, say); the loop clock reads 500 s
+    cam = RosRgbdCamera(
+        "/c", "/d", "/i", timeout_s=0.05, time_fn=lambda: 500.0, wall_fn=lambda: 10.2
+    )
     info = SimpleNamespace(k=[500.0, 0, 4.0, 0, 510.0, 3.0, 0, 0, 1], width=W, height=H)
     assert intrinsics_from_camera_info(SimpleNamespace(K=info.k, width=W, height=H)).fy == 510.0
     rgb = np.zeros((H, W, 3), np.uint8)
@@ -67,7 +71,8 @@ def test_ros_reader_pairs_colour_depth_and_info_by_stamp() -> None:
         cam.read()  # stamps 0.5 s apart
     cam.on_depth(image_msg(np.full((H, W), 400, np.uint16), "16UC1", stamp=10.01))
     f = cam.read()
-    assert isinstance(f, RgbdFrame) and f.t == 10.0 and f.intrinsics.cx == 4.0
+    # captured 0.2 s ago on the ROS clock: 0.2 s ago on the loop clock
+    assert isinstance(f, RgbdFrame) and f.t == pytest.approx(499.8) and f.intrinsics.cx == 4.0
     assert f.rgb[0, 0, 0] == 200 and f.depth_mm[2, 2] == 400.0
 
 
@@ -137,7 +142,10 @@ def test_realsense_reader_against_a_fake() -> None:
     f = cam.read()
     assert ("depth", W, H, "z16", 15) in fake.enabled
     assert f.depth_mm[0, 0] == pytest.approx(250.0) and np.isnan(f.depth_mm[1, 1])
-    assert f.intrinsics.cx == 4.0 and f.t == pytest.approx(12.345) and f.rgb.shape == (H, W, 3)
+    # a stamp on the camera's own counter (no domain given: hardware_clock) is anchored to the
+    # loop clock on arrival
+    assert f.intrinsics.cx == 4.0 and f.rgb.shape == (H, W, 3)
+    assert abs(f.t - time.monotonic()) < 1.0
     cam.disconnect()
     assert fake.stopped
 
