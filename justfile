@@ -11,6 +11,8 @@ bin := ".venv/bin"
 store := "data/demos_A"
 run := "runs/ivs_A_k4"
 model := "data/ivs_A_k4.onnx"
+# The robot side's tests (no torch on the robot PC): `just robot-check` runs them with numpy 1.26.
+robot_tests := "tests/deploy/test_dvrk.py tests/deploy/test_dvrk_first_contact.py tests/deploy/test_robot_safety.py tests/deploy/test_robot_side_files.py tests/deploy/test_camera.py tests/deploy/test_rgbd.py tests/deploy/test_stamps.py tests/deploy/test_no_torch.py tests/deploy/test_files.py tests/deploy/test_registration.py tests/deploy/test_sim_dvrk.py tests/collect/test_dvrk_backend.py"
 
 # Create the virtual environment and install everything (CPU torch from the local wheel).
 install:
@@ -29,6 +31,16 @@ test *args:
 
 lint:
     {{bin}}/ruff check . && {{bin}}/ruff format --check .
+
+# The robot PC's constraints (docs/ROBOT_PC.md): robot-side code that runs on Python 3.10
+# (static check) and robot-side tests in a second venv with numpy 1.26, as on ROS 2 Jazzy.
+robot-check *args:
+    {{bin}}/vermin -q -t=3.10- --no-tips --violations --eval-annotations deploy collect
+    test -x .venv-robot/bin/python || python3 -m venv .venv-robot
+    .venv-robot/bin/python -m pip install -q "numpy==1.26.4" "onnxruntime>=1.17" "opencv-python-headless>=4.8,<4.12" "pymunk>=7,<8" "zarr>=3.1.3,<4" "numcodecs>=0.16.6" "tqdm>=4.60" "pytest>=8" "pytest-timeout>=2" "hypothesis>=6"
+    .venv-robot/bin/python -m pip install -q --no-deps -e .
+    .venv-robot/bin/python -c "import numpy; assert numpy.__version__ == '1.26.4', numpy.__version__"
+    .venv-robot/bin/python -m pytest -q -p no:cacheprovider {{robot_tests}} {{args}}
 
 fmt:
     {{bin}}/ruff format . && {{bin}}/ruff check --fix .
