@@ -271,7 +271,8 @@ def sim_dvrk_rig(
     cfg = robot_cfg or DvrkConfig()
     shift = 1e-3 * (np.asarray(cfg.axes, dtype=float) @ np.asarray(frame_error_mm, dtype=float))
     placement = replace(cfg, origin_m=tuple(float(v) for v in np.asarray(cfg.origin_m) - shift))
-    fake = SimDvrk(world, placement)
+    # the console's first messages arrive 50 ms after the psm is made, as on a real PC
+    fake = SimDvrk(world, placement, first_data_s=0.05)
     robot = DvrkRobot(cfg, modules=fake, threaded=False, time_fn=lambda: world.t)
     robot.connect()
     return SimDvrkRig(

@@ -107,6 +107,7 @@ def test_full_trial_over_http_then_subtasks(setup) -> None:
     rig, session = setup["rig"], setup["session"]
     assert session.servo.cfg.reapproach_mm == 0.0  # off on the dVRK unless asked for
     d = Daemon(ServeConfig(port=0), session).start()
+    sim_t0 = rig.world.t
     try:
         t0 = time.perf_counter()
         job = _run_job(d, "/trial", {"seed": 0})
@@ -132,6 +133,9 @@ def test_full_trial_over_http_then_subtasks(setup) -> None:
         assert job["state"] == "done" and job["result"]["success"], job
         held = [x for x in rig.world.judge.blocks() if x.peg_id == 6]
         assert len(held) == 1 and held[0].state == "on_peg"
+        # one session of more than a minute of arm time: crtk's handles expire after 30 s
+        # (the fake raises if one is polled then), so none may be kept and polled
+        assert rig.world.t - sim_t0 > 60.0, rig.world.t - sim_t0
         print(f"registration {setup['reg_s']:.1f} s, trial {trial_s:.1f} s")
     finally:
         d.close("test end")
