@@ -17,10 +17,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from deploy.core.files import read_regular_text
 from deploy.daemon.config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
 from deploy.daemon.logs import configure_logging
 from deploy.daemon.server import Session, serve
-from deploy.daemon.session import SessionConfig, build_session
+from deploy.daemon.session import SessionConfig, build_session, default_on_uncertain
 from deploy.rig.hardware import add_hardware_args, hardware_config_from_args
 
 log = logging.getLogger(__name__)
@@ -28,6 +29,7 @@ log = logging.getLogger(__name__)
 #: ``SessionConfig -> session``: builds the loaded, connected session.
 SessionFactory = Callable[[SessionConfig], Session]
 PROG = "ivs-deploy"
+TOKEN_MAX_BYTES = 4096  # far above any bearer token
 
 
 def add_serve_args(
@@ -67,6 +69,12 @@ def add_serve_args(
         help="re-approach gate of pick corrections (docs/DEPLOY.md, 'Re-approach'; 0: off). "
         "None: on at the servo's default in sim, off on the dVRK until you turn it on",
     )  # fmt: skip
+    m.add_argument(
+        "--on-uncertain", choices=["hold", "report", "ignore"], default=None,
+        help="what a query the model's safety signal flags uncertain does (docs/DEPLOY.md): "
+        f"hold stops the correction, report only counts it. None: "
+        f"{default_on_uncertain('dvrk')} on the dVRK, {default_on_uncertain('sim')} in sim",
+    )  # fmt: skip
     b = parser.add_argument_group("backend")
     b.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")
     b.add_argument("--instrument", default="A", help="sim: profile name or TOML path")
@@ -80,7 +88,23 @@ def add_serve_args(
         default=None,
         help=f"file holding the bearer token (else ${TOKEN_ENV}); required off loopback",
     )
-    g.add_argument("--log-file", default=None, help="append JSON-lines logs here (else stderr)")
+    g.add_argument(
+        "--log-file", default=None,
+        help="append JSON-lines logs here (else stderr); it rotates at --log-max-mb",
+    )  # fmt: skip
+    g.add_argument(
+        "--log-max-mb", type=float, default=ServeConfig.log_max_bytes / 2**20,
+        help="rotate the log file at this size (MiB)",
+    )  # fmt: skip
+    g.add_argument(
+        "--log-backups", type=int, default=ServeConfig.log_backups,
+        help="rotated log files kept (FILE.1 is the newest)",
+    )  # fmt: skip
+    g.add_argument(
+        "--state-dir", default=None,
+        help="folder of the job journal (docs/DEPLOY.md, 'Journal'). "
+        "None: the --log-file's folder; no journal without either",
+    )  # fmt: skip
     g.add_argument(
         "--log-level",
         default="INFO",
@@ -97,11 +121,13 @@ def read_token(token_file: str | None) -> str | None:
     read is used but logged as a warning."""
     if token_file:
         path = Path(token_file)
-        try:
+        try:  # a regular file only (a FIFO named here must not block the start), at most 4 KiB
+            token = read_regular_text(path, TOKEN_MAX_BYTES, "token file").strip()
             mode = path.stat().st_mode
-            token = path.read_text().strip()
-        except OSError as e:
-            raise DaemonConfigError(f"token file {token_file}: {e.strerror}") from e
+        except OSError as e:  # read_regular's messages start with the path
+            raise DaemonConfigError(e.strerror or f"token file {token_file}: {e}") from e
+        except ValueError as e:  # not UTF-8
+            raise DaemonConfigError(str(e)) from e
         if mode & (stat.S_IRWXG | stat.S_IRWXO):
             log.warning(
                 "token file is readable by group/others: chmod 600 it",
@@ -119,10 +145,22 @@ def serve_config_from_args(args: argparse.Namespace) -> ServeConfig:
         host=args.host,
         port=args.port,
         token=read_token(args.token_file),
-        log_file=args.log_file,
-        log_level=args.log_level,
-        log_json=not args.plain_logs,
+        state_dir=args.state_dir,
+        **_log_options(args),
     )
+
+
+def _log_options(args: argparse.Namespace) -> dict[str, Any]:
+    mb = args.log_max_mb
+    if not (isinstance(mb, float) and 0 < mb < 1e6):
+        raise DaemonConfigError(f"--log-max-mb must be a positive size in MiB, got {mb!r}")
+    return {
+        "log_file": args.log_file,
+        "log_level": args.log_level,
+        "log_json": not args.plain_logs,
+        "log_max_bytes": int(mb * 2**20),
+        "log_backups": args.log_backups,
+    }
 
 
 def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
@@ -139,6 +177,7 @@ def session_config_from_args(args: argparse.Namespace) -> SessionConfig:
         sim_seed=args.sim_seed,
         hardware=hardware,
         reapproach_mm=args.reapproach,
+        on_uncertain=args.on_uncertain,
     )
 
 
@@ -152,13 +191,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     the model loads), build the session while /health answers, serve until SIGTERM."""
     try:
         session_cfg = session_config_from_args(args)
-        log_cfg = ServeConfig(
-            host=args.host,
-            port=args.port,
-            log_file=args.log_file,
-            log_level=args.log_level,
-            log_json=not args.plain_logs,
-        )
+        log_cfg = ServeConfig(host=args.host, port=args.port, **_log_options(args))
         configure_logging(log_cfg)
         cfg = serve_config_from_args(args)  # reads the token (and warns about its mode)
         check_bind(cfg)

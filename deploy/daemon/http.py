@@ -1,17 +1,17 @@
-"""HTTP handling: the listening server (backlog, connection cap, request deadline) and the
-request handler (routes, access checks, JSON answers).
+"""HTTP handling: the listening server (reception, workers, backlog) and the request handler
+(routes, access checks, JSON answers).
 
 Properties a hostile client cannot break (tests/deploy/test_daemon_fuzz.py):
 
 - every answer is JSON, including the stdlib's own parse errors; an unsupported method gets 405
   with an ``Allow`` header; a malformed request line, header or body gets a 4xx, never a 5xx;
-- the whole request (line, headers, body) must arrive within ``request_deadline_s``; a client
-  that trickles bytes is answered 408 or cut off, and cannot hold a thread longer than that;
-- at most ``max_connections`` requests are handled at once; beyond that ``reserve_connections``
-  more answer only ``GET /health`` and ``POST /abort``; the rest wait at most ``SLOT_WAIT_S``
-  for a slot and then get a quick 503;
+- a request reaches a worker thread only once it has arrived whole (``deploy.daemon.reception``):
+  clients that connect and trickle bytes hold no worker, are cut off with a 408 after
+  ``request_deadline_s``, and with a token configured a head without it is answered 401 at once;
+- at most ``max_connections`` whole requests are handled at once, and ``reserve_connections``
+  more workers are kept for ``GET /health`` and ``POST /abort``; beyond that a quick 503;
 - a client that goes away mid-request is counted (``client_gone`` in /metrics), not logged as a
-  traceback.
+  traceback; request lines are logged at a bounded rate (``deploy.daemon.logs.LogLimiter``).
 """
 
 from __future__ import annotations
@@ -26,11 +26,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import Any, Protocol
 
 from deploy.daemon.config import LOOPBACK_NAMES, ServeConfig, is_loopback
 from deploy.daemon.jobs import JobRunner
+from deploy.daemon.logs import LogLimiter
+from deploy.daemon.reception import Pending, Reception
 from deploy.daemon.validate import (
     RequestError,
     bool_field,
@@ -55,36 +57,10 @@ ROUTES = {
     "/abort": "POST",
 }
 ALL_METHODS = "GET, HEAD, POST"
-#: What a connection beyond the cap (on a reserve slot) may still ask.
+#: What the reserved workers serve (and what is never crowded out by other requests).
 RESERVED = {("GET", "/health"), ("HEAD", "/health"), ("POST", "/abort")}
-#: With every slot and the reserve busy, the accept loop waits this long for a slot to free
-#: before answering 503 (bounds what a connection flood costs the loop per connection).
-SLOT_WAIT_S = 0.02
-
-
-class RequestTimeout(OSError):
-    """The client did not send the whole request in time (answered 408). Not a TimeoutError,
-    which the stdlib would swallow without an answer."""
-
-
-class DeadlineReader(io.RawIOBase):
-    """Socket reads that give up at an absolute deadline (and after ``per_read_s`` of silence)."""
-
-    def __init__(self, sock: socket.socket, deadline: float, per_read_s: float) -> None:
-        self.sock, self.deadline, self.per_read_s = sock, deadline, per_read_s
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer: Any) -> int:
-        left = self.deadline - time.monotonic()
-        if left <= 0:
-            raise RequestTimeout("the request deadline passed")
-        self.sock.settimeout(min(self.per_read_s, left))
-        try:
-            return self.sock.recv_into(buffer)
-        except TimeoutError as e:
-            raise RequestTimeout(f"no data for {self.sock.gettimeout():.1f} s") from e
+#: Accepted requests of these paths are always logged (motion and aborts: an audit trail).
+ALWAYS_LOGGED = ("/trial", "/subtask", "/abort")
 
 
 def _route_path(path: str) -> str:
@@ -117,28 +93,28 @@ class Daemon(Protocol):
 
 
 class Handler(BaseHTTPRequestHandler):
-    """Routes requests to the daemon; every answer is JSON and no exception escapes."""
+    """Routes one whole request (read by the reception) to the daemon; every answer is JSON
+    and no exception escapes."""
 
     daemon: Daemon  # set on the subclass made per Daemon
-    reserved_only = False  # set per request on a connection beyond the cap
+    server: Server
     server_version = "ivs-deploy/1"
     sys_version = ""
-    protocol_version = "HTTP/1.0"  # one request per connection: the deadline covers all of it
+    protocol_version = "HTTP/1.0"  # one request per connection
+
+    def __init__(
+        self, request: Any, client_address: Any, server: Any, data: bytes, received: float
+    ) -> None:
+        self._data, self._received = data, received
+        super().__init__(request, client_address, server)
 
     # --- plumbing --------------------------------------------------------------------------
     def setup(self) -> None:
-        cfg = self.daemon.cfg
-        self._t0 = time.perf_counter()
         self.command, self.path, self._sent = "", "", False
         self.requestline, self.request_version = "", "HTTP/1.0"  # until a line is parsed
         super().setup()
-        plain = self.rfile
-        deadline = time.monotonic() + cfg.request_deadline_s
-        if self.reserved_only:  # a reserve slot: a short deadline, so it frees up fast
-            deadline = time.monotonic() + min(cfg.request_deadline_s, 1.0)
-        reader = DeadlineReader(self.connection, deadline, cfg.request_timeout_s)
-        self.rfile = io.BufferedReader(reader, 8192)
-        plain.close()
+        self.rfile.close()
+        self.rfile = io.BytesIO(self._data)  # the whole request, already read
 
     def log_message(self, format: str, *args: Any) -> None:  # the stdlib's stderr log: off
         pass
@@ -181,28 +157,14 @@ class Handler(BaseHTTPRequestHandler):
                 self.wfile.write(data)
         except (OSError, ValueError):  # the client is gone (or its socket already closed)
             self.daemon.count_event("client_gone")
-        path = self.path if len(self.path) <= 200 else self.path[:200] + "..."
-        log.info(
-            "request",
-            extra={
-                "fields": {
-                    "method": (self.command or "")[:20],
-                    "path": path,
-                    "status": status,
-                    "ms": round((time.perf_counter() - self._t0) * 1e3, 2),
-                    "client": self.client_address[0],
-                }
-            },
+        self.server.log_request(
+            self.command or "", self.path, status, self._received, self.client_address[0]
         )
 
     def handle_one_request(self) -> None:
         try:
             super().handle_one_request()
-        except RequestTimeout as e:
-            self.close_connection = True
-            self.daemon.count_event("request_timeout")
-            self._send(408, {"error": f"request timed out: {e}"})
-        except OSError:  # the client went away while we read
+        except OSError:  # the client went away while we answered
             self.close_connection = True
             self.daemon.count_event("client_gone")
 
@@ -244,18 +206,11 @@ class Handler(BaseHTTPRequestHandler):
     def _handle(self, route: Callable[[], tuple[int, dict[str, Any]]]) -> None:
         try:
             self._check_access()
-            if self.reserved_only and (self.command, _route_path(self.path)) not in RESERVED:
-                raise RequestError(
-                    503, "over capacity: only /health and /abort answered", {"Retry-After": "1"}
-                )
             status, body = route()
             self._send(status, body)
         except RequestError as e:
             self._send(e.status, {"error": e.message}, e.headers)
-        except RequestTimeout as e:
-            self.daemon.count_event("request_timeout")
-            self._send(408, {"error": f"request timed out: {e}"})
-        except ConnectionError:  # the client went away while we read its body
+        except ConnectionError:  # the client went away
             self.daemon.count_event("client_gone")
         except Exception as e:  # a bug here must not take the daemon down
             log.exception("request handler failed")
@@ -325,75 +280,137 @@ class Handler(BaseHTTPRequestHandler):
         return 202, job.to_dict()
 
 
-def _over_capacity_reply() -> bytes:
-    body = (json.dumps({"error": "over capacity: too many connections"}) + "\n").encode()
-    head = (
-        "HTTP/1.0 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-        f"Content-Length: {len(body)}\r\nRetry-After: 1\r\nConnection: close\r\n\r\n"
+def _listen(address: tuple[str, int], backlog: int) -> socket.socket:
+    """A non-blocking listening socket on ``address`` (IPv4 preferred for a name)."""
+    host, port = address
+    infos = socket.getaddrinfo(
+        host.strip("[]") or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
     )
-    return head.encode() + body
+    family, kind, proto, _, sockaddr = next((i for i in infos if i[0] == socket.AF_INET), infos[0])
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(sockaddr)
+        sock.listen(backlog)
+        sock.setblocking(False)
+    except BaseException:
+        sock.close()
+        raise
+    return sock
 
 
-OVER_CAPACITY = _over_capacity_reply()
-
-
-class Server(ThreadingHTTPServer):
-    """A threading HTTP server with a deep backlog and a cap on connections in flight."""
-
-    daemon_threads = True
+class Server:
+    """The listening socket, the reception (requests read whole, in one thread) and the
+    workers (one thread per whole request, at most ``max_connections``, plus
+    ``reserve_connections`` kept for /health and /abort)."""
 
     def __init__(self, address: tuple[str, int], handler: type[Handler], daemon: Daemon) -> None:
         cfg = daemon.cfg
-        self.request_queue_size = cfg.backlog  # read by server_activate() (listen)
-        self.events = daemon.count_event
-        self.count = daemon.count
-        self._slots = threading.BoundedSemaphore(cfg.max_connections)
-        self._reserve = threading.BoundedSemaphore(max(1, cfg.reserve_connections))
-        self._has_reserve = cfg.reserve_connections > 0
-        self._reserved_handler = type(
-            handler.__name__ + "Reserved", (handler,), {"reserved_only": True}
+        self.cfg = cfg
+        self.events, self.count = daemon.count_event, daemon.count
+        self.RequestHandlerClass = handler
+        self.limiter = LogLimiter(cfg.log_burst, cfg.log_interval_s)
+        self._workers = threading.BoundedSemaphore(cfg.max_connections)
+        self._reserve = (
+            threading.BoundedSemaphore(cfg.reserve_connections) if cfg.reserve_connections else None
         )
-        super().__init__(address, handler)
+        self.socket = _listen(address, cfg.backlog)
+        self.server_address = self.socket.getsockname()
+        self.reception = Reception(
+            self.socket, cfg, self._dispatch, self._refused, self.events, self.limiter.flush
+        )
+        self._done = threading.Event()
+        self._done.set()
 
-    def process_request(self, request: Any, client_address: Any) -> None:
-        if self._slots.acquire(blocking=False):
-            release, handler = self._slots.release, self.RequestHandlerClass
-        elif self._has_reserve and self._reserve.acquire(blocking=False):
-            release, handler = self._reserve.release, self._reserved_handler
-            self.events("over_capacity_reserve")
-        elif self._slots.acquire(timeout=SLOT_WAIT_S):  # a burst of quick requests drains fast
-            release, handler = self._slots.release, self.RequestHandlerClass
-        else:
-            self._refuse(request)
-            return
-        t = threading.Thread(
-            target=self._serve_one, args=(request, client_address, handler, release), daemon=True
-        )
+    # --- lifecycle (the names of socketserver's, which Daemon uses) -------------------------
+    def serve_forever(self, poll_interval: float = 0.1) -> None:
+        self._done.clear()
+        try:
+            self.reception.run(poll_interval)
+        finally:
+            self.limiter.flush(force=True)
+            self._done.set()
+
+    def shutdown(self) -> None:
+        """Stop the reception loop and wait for it (requests in workers finish on their own)."""
+        self.reception.stop()
+        self._done.wait(5.0)
+
+    def server_close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.socket.close()
+
+    # --- requests ---------------------------------------------------------------------------
+    def _dispatch(self, p: Pending) -> bool:
+        """A whole request: a worker thread for it, or False (none free)."""
+        head = p.head
+        route = (head.method, _route_path(head.path)) if head is not None else None
+        sem = None
+        if route in RESERVED and self._reserve is not None and self._reserve.acquire(False):
+            sem = self._reserve
+        elif self._workers.acquire(blocking=False):
+            sem = self._workers
+        if sem is None:
+            return False
+        t = threading.Thread(target=self._serve_one, args=(p, sem.release), daemon=True)
         try:
             t.start()
-        except RuntimeError:  # cannot start a thread: answer like any overload
-            release()
-            self._refuse(request)
+        except RuntimeError:  # cannot start a thread: answered like any overload
+            sem.release()
+            return False
+        return True
 
-    def _serve_one(self, request: Any, client_address: Any, handler: type, release) -> None:
+    def _serve_one(self, p: Pending, release: Callable[[], None]) -> None:
         try:
-            handler(request, client_address, self)
+            self.RequestHandlerClass(p.sock, p.addr, self, bytes(p.buf), p.t0)
         except Exception:
-            self.handle_error(request, client_address)
+            self.handle_error(p.sock, p.addr)
         finally:
-            self.shutdown_request(request)
+            self.shutdown_request(p.sock)
             release()
 
-    def _refuse(self, request: socket.socket) -> None:
-        """A quick 503 on the accept thread: nothing is read but what already arrived."""
-        self.events("over_capacity")
-        self.count(503)
+    @staticmethod
+    def shutdown_request(sock: socket.socket) -> None:
         with contextlib.suppress(OSError):
-            request.settimeout(0.05)
-            request.sendall(OVER_CAPACITY)
-            request.setblocking(False)
-            request.recv(65536)  # drained, so the close is a FIN rather than a reset
-        self.shutdown_request(request)
+            sock.shutdown(socket.SHUT_WR)
+        with contextlib.suppress(OSError):
+            sock.close()
+
+    def _refused(self, p: Pending, status: int) -> None:
+        """An answer the reception sent itself (401, 408, 414, 431, 503)."""
+        self.count(status)
+        head = p.head
+        client = p.addr[0] if isinstance(p.addr, tuple) and p.addr else "?"
+        self.log_request(
+            head.method if head else "", head.path if head else "", status, p.t0, client
+        )
+
+    def log_request(self, method: str, path: str, status: int, t0: float, client: str) -> None:
+        """One "request" line, unless the limiter leaves it out (accepted motion requests and
+        aborts are always logged)."""
+        always = method == "POST" and status < 400 and _route_path(path) in ALWAYS_LOGGED
+        kind = (
+            "unauthenticated"
+            if status in (401, 403)
+            else "refused"
+            if status >= 400
+            else "answered"
+        )
+        if not always and not self.limiter.allow(kind, status):
+            return
+        shown = path if len(path) <= 200 else path[:200] + "..."
+        log.info(
+            "request",
+            extra={
+                "fields": {
+                    "method": method[:20],
+                    "path": shown,
+                    "status": status,
+                    "ms": round((time.monotonic() - t0) * 1e3, 2),
+                    "client": client,
+                }
+            },
+        )
 
     def handle_error(self, request: Any, client_address: Any) -> None:
         """An exception escaped a handler: a gone client is counted, anything else logged as

@@ -505,6 +505,136 @@ def burst_health(
     }
 
 
+class SlowClients:
+    """``n`` clients that each hold a connection and trickle a request head one byte every
+    ``interval_s``, never finishing it (a slowloris); a client cut off by the daemon connects
+    again, so ``n`` stay connected. Use as a context manager; the trickle runs in a thread.
+
+    ``head`` defaults to a GET without a token: on a daemon with a token these are the
+    unauthenticated clients of docs/DEPLOY.md, "Hostile clients"."""
+
+    def __init__(
+        self,
+        port: int,
+        n: int,
+        interval_s: float = 0.25,
+        head: bytes = b"GET /status HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ",
+    ) -> None:
+        self.port, self.n, self.interval_s, self.head = port, n, interval_s, head
+        self.socks: list[socket.socket | None] = []
+        self.reconnects = 0
+        self.connect_failures = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _connect(self) -> socket.socket | None:
+        try:
+            s = socket.create_connection(("127.0.0.1", self.port), timeout=2.0)
+            s.sendall(self.head)
+            s.setblocking(False)
+            return s
+        except OSError:
+            self.connect_failures += 1
+            return None
+
+    def __enter__(self) -> SlowClients:
+        self.socks = [self._connect() for _ in range(self.n)]
+        self._thread = threading.Thread(target=self._trickle, name="slow-clients", daemon=True)
+        self._thread.start()
+        return self
+
+    def _trickle(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            for i, s in enumerate(self.socks):
+                if self._stop.is_set():
+                    return
+                try:
+                    if s is None:
+                        raise OSError("not connected")
+                    s.send(b"a")
+                except BlockingIOError:
+                    pass  # the daemon is not reading: still connected
+                except OSError:
+                    if s is not None:
+                        s.close()
+                        self.reconnects += 1
+                    self.socks[i] = self._connect()
+
+    @property
+    def connected(self) -> int:
+        return sum(s is not None for s in self.socks)
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for s in self.socks:
+            if s is not None:
+                s.close()
+
+
+def timed_request(port: int, data: bytes, timeout: float = 5.0) -> tuple[int | None, float]:
+    """Send one raw request on a fresh connection: (status or None, milliseconds from connect
+    to the whole answer)."""
+    t = time.perf_counter()
+    raw = b""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=timeout) as s:
+            s.sendall(data)
+            while chunk := s.recv(65536):
+                raw += chunk
+    except OSError:
+        return None, (time.perf_counter() - t) * 1e3
+    return parse_reply(raw)[0], (time.perf_counter() - t) * 1e3
+
+
+def abort_request(token: str | None) -> bytes:
+    """A valid ``POST /abort`` (with the bearer token when one is given)."""
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    return _request("POST", "/abort", b"{}", headers)
+
+
+def abort_latency(port: int, token: str | None, n: int = 20, pause_s: float = 0.05) -> dict:
+    """``n`` token-bearing ``POST /abort`` one after another: statuses and latency (ms)."""
+    ms: list[float] = []
+    statuses: Counter = Counter()
+    for _ in range(n):
+        status, took = timed_request(port, abort_request(token))
+        statuses[str(status)] += 1
+        ms.append(took)
+        time.sleep(pause_s)
+    ms.sort()
+    return {
+        "aborts": n,
+        "status": dict(statuses),
+        "p50_ms": round(statistics.median(ms), 1),
+        "max_ms": round(ms[-1], 1),
+    }
+
+
+def flood(port: int, data: bytes, n: int, workers: int = 8) -> Counter:
+    """Send ``data`` ``n`` times from ``workers`` threads; the status counts."""
+    out: Counter = Counter()
+    lock = threading.Lock()
+    left = iter(range(n))
+
+    def work() -> None:
+        while True:
+            with lock:
+                if next(left, None) is None:
+                    return
+            status, _ = timed_request(port, data)
+            with lock:
+                out[str(status)] += 1
+
+    threads = [threading.Thread(target=work, daemon=True) for _ in range(workers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
 #: Hostile edits of an exported model's ``ivs`` metadata: (name, edit, the field the refusal
 #: must name). ``edit`` maps a metadata dict to the edited one. Every one must be refused.
 def _set(key: str, value: Any):

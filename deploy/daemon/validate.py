@@ -149,12 +149,25 @@ def validate_trial(body: dict, max_seed: int) -> dict[str, Any]:
     return {"seed": int_field(body, "seed", 0, max_seed, required=True)}
 
 
+#: What ``POST /subtask`` may ask: a pick, a place, or a release (open the jaws where the tool
+#: is: the operator's answer when the session does not know what they hold).
+SUBTASK_KINDS = ("pick", "place", "release")
+
+
 def validate_subtask(body: dict) -> dict[str, Any]:
-    """``{"kind", "peg"?, "block"?}`` with ids checked against the kit (12 pegs, 6 blocks)."""
+    """``{"kind", "peg"?, "block"?}`` with ids checked against the kit (12 pegs, 6 blocks);
+    ``{"kind": "release"}`` takes neither."""
     only(body, {"kind", "peg", "block", "wait"})
     kind = body.get("kind")
-    if kind not in ("pick", "place"):
-        raise RequestError(400, f'\'kind\' must be "pick" or "place", got {_shown(kind)}')
+    if kind not in SUBTASK_KINDS:
+        raise RequestError(
+            400, f'\'kind\' must be "pick", "place" or "release", got {_shown(kind)}'
+        )
+    if kind == "release":
+        given = sorted(k for k in ("peg", "block") if k in body)
+        if given:
+            raise RequestError(400, f"release takes no 'peg' or 'block' (got {given})")
+        return {"kind": kind, "peg": None, "block": None}
     peg = int_field(body, "peg", 0, KIT_PEGS - 1, required=kind == "place")
     block = int_field(body, "block", 0, KIT_BLOCKS - 1, required=False)
     if kind == "pick" and peg is None and block is None:

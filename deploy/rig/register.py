@@ -344,7 +344,7 @@ def fit_samples(data: dict, cfg: RegistrationConfig, backend: str = "") -> Regis
         rms_mm=rms_mm,
         points=fit.n,
         samples=int(seen.sum()),
-        date=_dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
+        date=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
         backend=backend,
         camera_to_robot=cam_to_robot,
         rms_3d_mm=rms3,
@@ -410,6 +410,15 @@ def sim_rig(cfg: RegistrationConfig) -> Rig:
     return camera_rig(
         world.robot, camera, lambda dt: world.step_to(world.t + dt), lambda: world.t, truth=world
     )
+
+
+def sim_dvrk_rig_for(rig: Any) -> Rig:
+    """The rig ``register`` drives on a ``deploy.rig.sim_dvrk.SimDvrkRig``, built as the dVRK
+    backend builds it (``camera_rig``): the adapter, the RGB-D camera seen through
+    ``RgbdHeightCamera`` (colour, height above the fitted board plane, depth, intrinsics) and
+    simulated time; the prior is the camera's nominal mapping (never the true one)."""
+    camera = RgbdHeightCamera(rig.camera, rig.world.camera.affine)
+    return camera_rig(rig.robot, camera, rig.clock.sleep, rig.clock.now)
 
 
 def dvrk_rig(cfg: RegistrationConfig) -> Rig:

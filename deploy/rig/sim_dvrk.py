@@ -25,7 +25,8 @@ interface (``deploy.vision.rgbd.RgbdFrame``: colour, depth along the optical axi
   adapter's servo interpolation (``DvrkRobot(threaded=False)``) at ``servo_hz``.
 
 ``sim_dvrk_rig(...)`` builds the lot: the world, the connected ``DvrkRobot``, the camera and
-the clock; ``registration_rig(rig)`` is what ``deploy.rig.register.register`` drives on it. The simulator is imported only here (``deploy.rig.sim._sim2d``).
+the clock; ``deploy.rig.register.sim_dvrk_rig_for(rig)`` is what ``register`` drives on it. The
+simulator is imported only here (``deploy.rig.sim._sim2d``).
 """
 
 from __future__ import annotations
@@ -278,15 +279,3 @@ def sim_dvrk_rig(
     return SimDvrkRig(
         world, fake, robot, SimRgbdCamera(world), SimDvrkClock(world, robot, cfg.servo_hz)
     )
-
-
-def registration_rig(rig: SimDvrkRig) -> Any:
-    """The ``deploy.rig.register.Rig`` that ``register`` drives on this setup, built as the
-    dVRK backend builds it (``camera_rig``): the adapter, the RGB-D camera seen through
-    ``RgbdHeightCamera`` (colour, height above the fitted board plane, depth, intrinsics) and
-    simulated time; the prior is the camera's nominal mapping (never the true one)."""
-    from deploy.rig.register import camera_rig
-    from deploy.vision.rgbd import RgbdHeightCamera
-
-    camera = RgbdHeightCamera(rig.camera, rig.world.camera.affine)
-    return camera_rig(rig.robot, camera, rig.clock.sleep, rig.clock.now)

@@ -35,6 +35,7 @@ from deploy.daemon import (
     parse_body,
     read_token,
     serve_config_from_args,
+    session_config_from_args,
 )
 from deploy.daemon.session import SessionConfig, SubtaskRefused
 from deploy.policy.onnx_policy import vote
@@ -72,7 +73,9 @@ class CountingCamera:
 
     def read(self) -> Frame:
         self.seq += 1
-        return Frame(np.zeros((8, 8, 3), np.uint8), time.monotonic(), self.seq)
+        rgb = np.zeros((8, 8, 3), np.uint8)
+        rgb.flat[:4] = np.frombuffer(self.seq.to_bytes(4, "little"), np.uint8)  # never identical
+        return Frame(rgb, time.monotonic(), self.seq)
 
     def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
         return xy
@@ -100,6 +103,9 @@ class FakeSession:
 
     def run_subtask(self, *, kind: str, peg: int | None, block: int | None, abort) -> dict:
         self.calls.append(("subtask", kind, peg, block))
+        if kind == "release":
+            self.robot.hold()
+            return {"status": "done"}
         res = run_correction(
             self.robot,
             CountingCamera(),
@@ -606,3 +612,63 @@ def test_serve_cli_convention(capsys) -> None:
     for action in parser._actions:
         if action.dest != "help":
             assert action.help, f"--{action.dest} has no help"
+
+
+def test_on_uncertain_holds_on_the_dvrk_by_default_as_help_says(capsys) -> None:
+    from deploy.daemon.session import daemon_servo_config
+
+    parser = add_serve_args(argparse.ArgumentParser())
+    resolved = {}
+    for backend in ("sim", "dvrk"):
+        args = parser.parse_args(["--model", "m", "--backend", backend])
+        resolved[backend] = session_config_from_args(args).servo_config().on_uncertain
+        assert resolved[backend] == daemon_servo_config(backend).on_uncertain
+    assert resolved == {"sim": "report", "dvrk": "hold"}  # the simulator keeps its default
+    for choice in ("hold", "report", "ignore"):
+        args = parser.parse_args(["--model", "m", "--backend", "dvrk", "--on-uncertain", choice])
+        assert session_config_from_args(args).servo_config().on_uncertain == choice
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--model", "m", "--on-uncertain", "panic"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"None: {resolved['dvrk']} on the dVRK, {resolved['sim']} in sim" in text
+
+
+def test_release_is_validated_like_the_other_subtasks(daemon: Daemon) -> None:
+    for body in ({"kind": "release", "peg": 3}, {"kind": "release", "block": 1}):
+        status, reply = request(daemon, "POST", "/subtask", body)
+        assert status == 400 and "release takes no" in reply["error"]
+    status, job = request(daemon, "POST", "/subtask", {"kind": "release", "wait": True})
+    assert status == 200 and job["params"] == {"kind": "release", "peg": None, "block": None}
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dir", "devzero", "missing"])
+def test_a_token_file_that_is_not_a_regular_file_is_refused_at_once(
+    tmp_path: Path, kind: str
+) -> None:
+    path = Path("/dev/zero") if kind == "devzero" else tmp_path / "token"
+    if kind == "fifo":
+        os.mkfifo(path)  # a plain open() blocks here until a writer appears
+    elif kind == "dir":
+        path.mkdir()
+    out: list[BaseException] = []
+
+    def read() -> None:
+        try:
+            read_token(str(path))
+        except BaseException as e:
+            out.append(e)
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(2.0)
+    if t.is_alive():  # unblock the reader (a writer opens the FIFO), then fail
+        os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+        pytest.fail(f"reading a {kind} token file blocked")
+    assert out and isinstance(out[0], DaemonConfigError), out
+    message = str(out[0])
+    assert str(path) in message and "\n" not in message
+    if kind != "missing":
+        assert "not a regular file" in message

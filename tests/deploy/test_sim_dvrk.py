@@ -20,8 +20,8 @@ import pytest
 from deploy.daemon import Daemon, ServeConfig, session_config_from_args
 from deploy.daemon.session import dvrk_session
 from deploy.policy.onnx_policy import OnnxEnsemble
-from deploy.rig.register import RegistrationConfig, register
-from deploy.rig.sim_dvrk import registration_rig, sim_dvrk_rig
+from deploy.rig.register import RegistrationConfig, register, sim_dvrk_rig_for
+from deploy.rig.sim_dvrk import sim_dvrk_rig
 from deploy.trials.trial import pick
 from deploy.trials.vision_trial import map_pose
 from deploy.vision.perception import VisionObservation
@@ -39,7 +39,7 @@ def setup(tmp_path_factory, assets_dir):
     out = tmp_path_factory.mktemp("reg") / "registration.toml"
     cfg = RegistrationConfig(backend="dvrk", out=out, nx=4, ny=3, approaches=2, speed_mm_s=30.0)
     t0 = time.perf_counter()
-    register(cfg, rig=registration_rig(rig))
+    register(cfg, rig=sim_dvrk_rig_for(rig))
     rig.world.renderer.fiducial = None  # the ball comes off the shaft before the trials
     reg = load_registration(out)
     policy = OnnxEnsemble(str(assets_dir / "regress_A_k4.onnx"))
