@@ -35,7 +35,7 @@ lint:
 # The robot PC's constraints (docs/ROBOT_PC.md): robot-side code that runs on Python 3.10
 # (static check) and robot-side tests in a second venv with numpy 1.26, as on ROS 2 Jazzy.
 robot-check *args:
-    {{bin}}/vermin -q -t=3.10- --no-tips --violations --eval-annotations deploy collect
+    {{bin}}/vermin -q -t=3.10- --no-tips --violations --eval-annotations deploy collect sim2d
     test -x .venv-robot/bin/python || python3 -m venv .venv-robot
     .venv-robot/bin/python -m pip install -q "numpy==1.26.4" "onnxruntime>=1.17" "opencv-python-headless>=4.8,<4.12" "pymunk>=7,<8" "zarr>=3.1.3,<4" "numcodecs>=0.16.6" "tqdm>=4.60" "pytest>=8" "pytest-timeout>=2" "hypothesis>=6"
     .venv-robot/bin/python -m pip install -q --no-deps -e .

@@ -14,6 +14,16 @@ A lock file whose content no writer of ours wrote (empty, not JSON, a pid that i
 id, a missing pid or host) is refused with `LockFileError` naming the file; remove it if no
 recorder is running, or pass ``break_lock=True``. An empty file is first given a moment: a
 writer that has just created it has not yet written its content.
+
+One store, one lock, whatever the path's spelling: the lock file is named after the store's
+resolved path (symlinks, ``..`` and relative paths resolved), and a writer also takes a
+``flock`` on the store directory itself, which no spelling (a bind mount, a lock file deleted
+under a running writer) escapes. The directory lock follows the lock file's rules: the kernel
+drops both when the holder dies, and a directory lock still held in this process by a writer
+whose lock file lock is gone (a writer abandoned without `release`, as the crash tests do) is
+stale and taken over. The lock file is never opened through a symbolic link (``O_NOFOLLOW``), and
+one that is a link, a FIFO, a device or a directory is refused with `LockFileError`
+(``break_lock`` does not apply: remove it).
 """
 
 from __future__ import annotations
@@ -30,16 +40,22 @@ import time
 from pathlib import Path
 from typing import Any
 
-from collect.schema import LockFileError, StoreLockedError
+from collect.files import IrregularFile, open_regular
+from collect.schema import LockFileError, StoreError, StoreLockedError
 
 log = logging.getLogger(__name__)
 
 LOCK_SUFFIX = ".lock"
 
+_DIR_HOLDERS: dict[tuple[int, int], WriterLock] = {}
+"""(st_dev, st_ino) of each store directory this process holds a directory lock on -> holder."""
+
 
 def lock_path(store_path: str | os.PathLike[str]) -> Path:
-    """Where the writer lock of a store lives: ``<store>.lock`` next to it."""
-    p = Path(store_path)
+    """Where the writer lock of a store lives: ``<store>.lock`` next to the store's resolved
+    path, so that every spelling of one store (a symlink, ``a/..``, a relative path) names one
+    lock file."""
+    p = Path(store_path).resolve()
     return p.with_name(p.name + LOCK_SUFFIX)
 
 
@@ -94,6 +110,7 @@ class WriterLock:
         self.path = lock_path(store_path)
         self.break_lock = break_lock
         self._fd: int | None = None
+        self._dir_fd: int | None = None
 
     @property
     def held(self) -> bool:
@@ -107,16 +124,10 @@ class WriterLock:
         """
         deadline = time.monotonic() + patience_s
         for _ in range(1000):
-            self.path.parent.mkdir(parents=True, exist_ok=True)
             try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-                created = True
-            except FileExistsError:
-                try:
-                    fd = os.open(self.path, os.O_RDWR | os.O_CLOEXEC)
-                except FileNotFoundError:  # released between the two opens
-                    continue
-                created = False
+                fd, created = self._open()
+            except FileNotFoundError:  # released between the two opens
+                continue
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as e:
@@ -146,11 +157,90 @@ class WriterLock:
                 self._check_malformed(fd, problem)
             elif previous:
                 self._check_stale(fd, previous)
+            try:
+                self.hold_store()
+            except StoreLockedError:
+                if created:
+                    self.path.unlink()  # ours, empty: leave no file that reads as malformed
+                os.close(fd)
+                raise
             self._write(fd)
             self._fd = fd
             log.debug("acquired %s", self.path)
             return
         raise StoreLockedError(f"could not acquire {self.path}: it keeps changing under us")
+
+    def _open(self) -> tuple[int, bool]:
+        """(descriptor, created) of the lock file: created if absent, else opened, never through
+        a link and never unless it is a regular file."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC | os.O_NOFOLLOW
+            return os.open(self.path, flags, 0o644), True
+        except FileExistsError:
+            pass
+        except OSError as e:
+            raise self._cannot_create(e) from None
+        try:
+            return open_regular(self.path, os.O_RDWR, follow=False), False
+        except IrregularFile as e:
+            raise LockFileError(
+                f"lock file {self.path} of demo store {self.store} is {e.kind}, not a regular"
+                " file; a writer never opens a lock file through a link or reads a special file:"
+                " remove it if no recorder is running"
+            ) from None
+        except FileNotFoundError:
+            raise
+        except OSError as e:
+            raise self._cannot_create(e) from None
+
+    def _cannot_create(self, e: OSError) -> StoreError:
+        why = "read-only" if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM) else "unusable"
+        return StoreError(
+            f"demo store {self.store}: its lock file {self.path} cannot be opened for writing"
+            f" ({e.strerror}): the store's folder is {why}"
+        )
+
+    def hold_store(self) -> None:
+        """``flock`` the store directory itself (if it exists yet), so that a writer through a
+        path this lock file's name does not see (a bind mount) is refused too. A file system
+        without ``flock`` on directories is left to the lock file."""
+        if self._dir_fd is not None or not self.store.is_dir():
+            return
+        try:
+            dfd = os.open(self.store, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        except OSError:
+            return
+        st = os.fstat(dfd)
+        key = (st.st_dev, st.st_ino)
+        stale = _DIR_HOLDERS.get(key)
+        if stale is not None and stale is not self and not stale.held:
+            log.warning("taking over the directory lock of %s: its writer is gone", self.store)
+            stale._drop_dir()
+        try:
+            fcntl.flock(dfd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(dfd)
+            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise StoreLockedError(
+                    f"demo store {self.store} is already open for writing through another path"
+                    f" (its directory is locked, though {self.path} is not); close that writer"
+                    " first"
+                ) from None
+            log.debug("no flock on the directory %s (%s)", self.store, e.strerror)
+            return
+        self._dir_fd = dfd
+        _DIR_HOLDERS[key] = self
+
+    def _drop_dir(self) -> None:
+        """Close the directory lock (if held) and forget it."""
+        if self._dir_fd is None:
+            return
+        for key, holder in list(_DIR_HOLDERS.items()):
+            if holder is self:
+                del _DIR_HOLDERS[key]
+        os.close(self._dir_fd)
+        self._dir_fd = None
 
     def _check_malformed(self, fd: int, problem: str) -> None:
         """Called holding the flock on a lock file whose content is not a holder's record."""
@@ -216,6 +306,7 @@ class WriterLock:
             self.path.unlink()
         os.close(self._fd)
         self._fd = None
+        self._drop_dir()
         log.debug("released %s", self.path)
 
 
@@ -227,9 +318,13 @@ def read_holder(store_path: Path) -> dict[str, Any] | None:
     """
     path = lock_path(store_path)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+        fd = open_regular(path, os.O_RDONLY, follow=False)
     except FileNotFoundError:
         return None
+    except IrregularFile as e:
+        return {"held": False, "problem": f"{e.kind}, not a regular file"}
+    except OSError as e:
+        return {"held": False, "problem": f"unreadable: {e.strerror}"}
     try:
         holder, problem = _read(fd)
         try:

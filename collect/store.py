@@ -18,11 +18,24 @@ Hostile input: every ``.zarray`` is read as JSON and its codecs checked against 
 every chunk's Blosc header is checked against its file before it is decoded, so no decompressor
 sees a short buffer; meta rows are range-checked and (format v2) digested, and the reader checks
 an episode's digests when it reads it. See docs/FORMAT.md.
+
+Special files: nothing that is not a regular file is ever read. A FIFO, device or socket in place
+of zarr metadata (``.zarray``, ``.zattrs``, ``.zgroup``, ...) makes the store unreadable with an
+error naming it, one in place of a chunk file is that chunk's damage (naming the key), and a
+writer refuses a store holding any special file, before it records anything. Metadata larger
+than `MAX_METADATA_BYTES` is refused too.
+
+Failures while writing: a store the writer cannot write into (read-only, wrong permissions) is
+refused when it is opened, before an episode is recorded; a commit that fails (a full disk, an
+I/O error) raises one `StoreError` line naming the store and the cause, and leaves the committed
+episodes as they were (the torn tail is trimmed by the next writer). Frames with non-finite
+float fields (NaN or infinite poses, times) are refused by `DemoWriter.add_frame`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -30,6 +43,7 @@ import math
 import os
 import shutil
 import socket
+import stat
 import struct
 import time
 import uuid
@@ -45,6 +59,7 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
+from collect.files import IrregularFile, open_regular
 from collect.lock import WriterLock, lock_path, read_holder
 from collect.schema import (
     DATA_FIELDS,
@@ -64,6 +79,7 @@ from collect.schema import (
     meta_row_problems,
     validate_attrs,
 )
+from deploy.core.files import MAX_CONFIG_BYTES, file_kind
 
 __all__ = [
     "DemoReader",
@@ -95,6 +111,10 @@ BLOSC_HEADER_BYTES = 16
 _BLOSC_MEMCPYED = 0x02  # header flag: the block data is stored uncompressed
 _BLOSC_ZSTD = 4  # header flags >> 5: the compressor format of zstd
 _MISSING = "is missing"
+ZARR_METADATA = (".zarray", ".zattrs", ".zgroup", ".zmetadata", "zarr.json")
+"""File names zarr reads as metadata (format 2 and 3)."""
+MAX_METADATA_BYTES = MAX_CONFIG_BYTES
+"""Largest zarr metadata file read (a real one is a few hundred bytes)."""
 
 
 @dataclass(frozen=True)
@@ -136,13 +156,51 @@ def _open_root(path: Path, *, writable: bool) -> zarr.Group:
         raise StoreError(f"{path}: zarr format 3 store; {LAYOUT} v{VERSION} is zarr format 2")
     if not (path / ".zgroup").exists():
         raise StoreError(f"{path}: not a zarr format 2 group (no .zgroup)")
-    problems = _codec_problems(path)  # before zarr instantiates any codec
+    problems = [  # before zarr opens any of them: a FIFO would block it
+        f"{rel} {why}"
+        for rel, why in _special_entries(path)
+        if rel.rsplit("/", 1)[-1] in ZARR_METADATA
+    ]
+    problems = problems or _codec_problems(path)  # before zarr instantiates any codec
     if problems:
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         raise StoreError(f"{path}: {problems[0]}{more}")
     store = LocalStore(path, read_only=not writable)
     mode = "r+" if writable else "r"
     return zarr.open_group(store, mode=mode, zarr_format=2, use_consolidated=False)
+
+
+def _special_entries(path: Path) -> Iterator[tuple[str, str]]:
+    """(path relative to the store, what is wrong) for every entry under ``path`` that is
+    neither a directory nor a regular file (a FIFO, device, socket, dangling link), and for every
+    zarr metadata file larger than `MAX_METADATA_BYTES`. Reads no file; links are not followed
+    into directories."""
+    stack = [path]
+    while stack:
+        folder = stack.pop()
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:
+            continue  # vanished, or unreadable: the checks that need it report it
+        for entry in entries:
+            rel = Path(entry.path).relative_to(path).as_posix()
+            try:
+                if entry.is_dir(follow_symlinks=False):
+                    stack.append(Path(entry.path))
+                    continue
+                st = entry.stat()  # follows a link: what zarr would open
+            except FileNotFoundError:
+                yield rel, "is a dangling symbolic link"
+                continue
+            except OSError as e:
+                yield rel, f"cannot be examined ({e.strerror})"
+                continue
+            if stat.S_ISDIR(st.st_mode):
+                continue
+            if not stat.S_ISREG(st.st_mode):
+                yield rel, f"is {file_kind(st.st_mode)}, not a regular file"
+            elif entry.name in ZARR_METADATA and st.st_size > MAX_METADATA_BYTES:
+                yield rel, f"is {st.st_size} bytes, more than zarr metadata can be"
 
 
 def _codec_problems(path: Path) -> list[str]:
@@ -155,7 +213,7 @@ def _codec_problems(path: Path) -> list[str]:
     for spec_file in sorted(path.rglob(".zarray")):
         name = spec_file.parent.relative_to(path).as_posix()
         try:
-            spec = json.loads(spec_file.read_bytes())
+            spec = json.loads(_read_small(spec_file))
         except (OSError, ValueError) as e:
             problems.append(f"{name}/.zarray is not readable JSON ({e})")
             continue
@@ -164,6 +222,16 @@ def _codec_problems(path: Path) -> list[str]:
             continue
         problems += _array_codec_problems(name, spec)
     return problems
+
+
+def _read_small(file: Path) -> bytes:
+    """A metadata file's bytes: regular files only, at most `MAX_METADATA_BYTES`."""
+    fd = open_regular(file)
+    with os.fdopen(fd, "rb") as f:
+        data = f.read(MAX_METADATA_BYTES + 1)
+    if len(data) > MAX_METADATA_BYTES:
+        raise ValueError(f"more than {MAX_METADATA_BYTES} bytes")
+    return data
 
 
 def _array_codec_problems(name: str, spec: dict[str, Any]) -> list[str]:
@@ -211,7 +279,7 @@ def _blosc_problem(file: Path, expected_nbytes: int | None) -> str | None:
     short or overwritten file is refused here instead of read past its end.
     """
     try:
-        with open(file, "rb") as f:
+        with os.fdopen(open_regular(file), "rb") as f:
             size = os.fstat(f.fileno()).st_size
             head = f.read(BLOSC_HEADER_BYTES)
             if size < BLOSC_HEADER_BYTES:
@@ -239,6 +307,8 @@ def _blosc_problem(file: Path, expected_nbytes: int | None) -> str | None:
             starts = struct.unpack(f"<{nblocks}i", f.read(4 * nblocks))
     except FileNotFoundError:
         return _MISSING
+    except IrregularFile as e:
+        return f"is {e.kind}, not a regular file"
     except OSError as e:
         return f"cannot be read ({e.strerror})"
     if any(not first <= b < cbytes for b in starts):
@@ -504,6 +574,12 @@ def check_store(
     report.num_episodes, report.num_frames = insp.num_episodes, insp.num_frames
     if not report.errors:
         report.errors += _header_scan(insp, path)
+    said = " ".join(report.errors)
+    report.warnings += [  # beyond the committed rows: harmless to readers, refused by a writer
+        f"{rel} {why}; a writer refuses this store until it is removed"
+        for rel, why in _special_entries(path)
+        if rel not in said
+    ]
     holder = read_holder(path)
     if holder and holder.get("problem"):
         report.warnings.append(
@@ -816,6 +892,20 @@ def _plain(obj: Any) -> Any:
     return json.loads(canonical_json(obj))
 
 
+def _writing_empty_chunks(arr: zarr.Array) -> zarr.Array:
+    """``arr`` as an array that writes a chunk even when it holds only the fill value.
+
+    A frame of zeros (a black image, a pose at the origin) must still land as a chunk file: the
+    store's checks read a missing chunk file as damage. zarr 3.1.6 has
+    ``Array.with_config``; zarr 3.1.3-3.1.5 take the setting from the global config when an
+    array is opened, so the array is reopened under it there.
+    """
+    if hasattr(arr, "with_config"):
+        return arr.with_config({"write_empty_chunks": True})
+    with zarr.config.set({"array.write_empty_chunks": True}):  # pragma: no cover - zarr < 3.1.6
+        return zarr.open_array(store=arr.store, path=arr.path, mode="r+")
+
+
 class DemoWriter:
     """Appends episodes to a store; one writer per store (a lock file enforces it).
 
@@ -851,11 +941,9 @@ class DemoWriter:
         if total:  # the next commit rewrites the chunk that holds the last committed frame
             for key, arr in insp.data.items():
                 _check_chunk_files(path, f"data/{key}", arr, total - 1, total)
-        self._meta_arrays = {
-            k: a.with_config({"write_empty_chunks": True}) for k, a in insp.meta.items()
-        }
-        self._ends_array = insp.ends_array.with_config({"write_empty_chunks": True})
-        self._data = {k: a.with_config({"write_empty_chunks": True}) for k, a in insp.data.items()}
+        self._meta_arrays = {k: _writing_empty_chunks(a) for k, a in insp.meta.items()}
+        self._ends_array = _writing_empty_chunks(insp.ends_array)
+        self._data = {k: _writing_empty_chunks(a) for k, a in insp.data.items()}
         if insp.torn:
             self._trim(n, total)
         if n == 0 and self._data:  # no committed frames: let the first episode set the schema
@@ -903,6 +991,7 @@ class DemoWriter:
         try:
             if not (path / ".zgroup").exists():
                 _create(path, attrs)
+            _check_writable(path)
             root = _open_root(path, writable=True)
             writer = cls(path, root, lock, durable)
             if exists and attrs is not None:
@@ -1002,6 +1091,13 @@ class DemoWriter:
         if self._episode_meta is None:
             raise RuntimeError("add_frame before begin_episode")
         frame = {k: self._coerce_field(k, v) for k, v in fields.items()}
+        for key, arr in frame.items():
+            if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
+                raise ValueError(
+                    f"episode {self.num_episodes} frame {len(self._frames)}: {key} is"
+                    f" {arr.tolist()}, not finite; frame refused (the frames before it and the"
+                    " store are unchanged)"
+                )
         expected = set(self._frames[0]) if self._frames else set(self._data) or None
         if expected is not None and set(frame) != expected:
             raise ValueError(
@@ -1046,10 +1142,26 @@ class DemoWriter:
         self._episode_meta, self._frames = None, []
 
     def commit_episode(self) -> int:
-        """Write the episode in flight to the store; returns its index."""
-        for _ in self._commit_steps():
-            pass
+        """Write the episode in flight to the store; returns its index.
+
+        A write that fails (a full disk, an I/O error) raises one `StoreError` line naming the
+        store and the cause; the committed episodes are untouched and the episode stays in
+        flight (commit it again once there is room, or discard it).
+        """
+        n = self.num_episodes
+        try:
+            for _ in self._commit_steps():
+                pass
+        except OSError as e:
+            raise self._write_failed(n, e) from None
         return self.num_episodes - 1
+
+    def _write_failed(self, n: int, e: OSError) -> StoreError:
+        where = f" writing {e.filename}" if e.filename else ""
+        return StoreError(
+            f"{self.path}: cannot commit episode {n}{where}: {e.strerror or e}; the {n} committed"
+            " episode(s) are intact, the episode in flight is not stored"
+        )
 
     def _commit_steps(self) -> Iterator[str]:
         """The commit, one store mutation per step (tests stop it half way to fake a crash)."""
@@ -1107,7 +1219,7 @@ class DemoWriter:
         arr = self._root["data"].create_array(
             key, shape=(0, *row), chunks=chunks, dtype=sample.dtype, compressors=codec, fill_value=0
         )
-        arr = arr.with_config({"write_empty_chunks": True})
+        arr = _writing_empty_chunks(arr)
         self._data[key] = arr
         return arr
 
@@ -1136,6 +1248,39 @@ def _cast(key: str, arr: np.ndarray, dtype: np.dtype) -> np.ndarray:
             return out
         raise ValueError(f"field {key!r}: values out of range for {dtype}")
     raise ValueError(f"field {key!r}: dtype {arr.dtype} cannot be stored as {dtype}")
+
+
+def _check_writable(path: Path) -> None:
+    """Refuse a store with a special file anywhere (a commit would read or replace it) or a
+    folder this process cannot create files in (read-only mount, permissions): both are found
+    before an episode is recorded, not at its commit."""
+    special = list(_special_entries(path))
+    if special:
+        more = f" (and {len(special) - 1} more)" if len(special) > 1 else ""
+        rel, why = special[0]
+        raise StoreError(f"{path}: refusing to write: {rel} {why}{more}")
+    folders = [path, *(path / rel for rel in _subfolders(path))]
+    for folder in folders:
+        probe = folder / f".write-probe-{uuid.uuid4().hex[:8]}.partial"
+        try:
+            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+            probe.unlink()
+        except OSError as e:
+            why = "read-only" if e.errno == errno.EROFS else "not writable"
+            raise StoreError(
+                f"{path}: the demo store is {why} ({folder}: {e.strerror}); nothing recorded"
+            ) from None
+
+
+def _subfolders(path: Path) -> list[str]:
+    """Every folder under ``path``, relative to it (links not followed)."""
+    out, stack = [], [path]
+    while stack:
+        for entry in os.scandir(stack.pop()):
+            if entry.is_dir(follow_symlinks=False):
+                out.append(Path(entry.path).relative_to(path).as_posix())
+                stack.append(Path(entry.path))
+    return out
 
 
 def _fsync_path(path: Path) -> None:

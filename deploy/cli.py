@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from deploy.core import conventions as cc
+from deploy.core.files import not_a_file
 from deploy.daemon import add_serve_args
 from deploy.policy.servo import ServoConfig
 from deploy.rig.hardware import add_hardware_args
@@ -137,8 +138,9 @@ def _eval_config(a: argparse.Namespace) -> EvalConfig:
         raise cc.UsageError("--policy cal needs --calibration CAL.onnx")
     for name in ("model", "calibration"):
         path = getattr(a, name)
-        if path and not Path(path).is_file():
-            raise FileNotFoundError(f"--{name} {path}: no such file")
+        why = not_a_file(path) if path else ""
+        if why:
+            raise FileNotFoundError(f"--{name} {path}: {why}")
     return EvalConfig(
         policy=a.policy,
         instrument=a.instrument,

@@ -15,12 +15,12 @@ a pure function of the seed. See docs/PERCEPTION.md.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .files import read_profile_text, tomllib
 from .profile import ProfileError, check_field, table_toml
 
 CAMERA_DIR = Path(__file__).with_name("profiles") / "cameras"
@@ -123,9 +123,9 @@ def load_camera_profile(name_or_path: str | Path | CameraProfile | None) -> Came
                 f"(shipped: {', '.join(shipped_camera_profiles())}; or give a .toml path)"
             )
     try:
-        text = p.read_text()
-    except OSError as e:
-        raise CameraProfileError(f"{p}: cannot read: {e.strerror}") from None
+        text = read_profile_text(p)
+    except (OSError, ValueError) as e:
+        raise CameraProfileError(f"camera profile {e}") from None
     return parse_camera_profile(text, str(p))
 
 

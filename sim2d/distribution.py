@@ -44,13 +44,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .files import read_profile_text, tomllib
 from .profile import InstrumentProfile, ProfileError, load_profile, parse_profile
 
 DIST_DIR = Path(__file__).with_name("profiles") / "distributions"
@@ -322,12 +322,16 @@ def load_distribution(name_or_path: str | Path) -> InstrumentDistribution:
     s = str(name_or_path)
     shipped = DIST_DIR / f"{s}.toml"
     path = shipped if ("/" not in s and not s.endswith(".toml") and shipped.exists()) else Path(s)
-    if not path.is_file():
+    if not path.exists():
         names = ", ".join(sorted(p.stem for p in DIST_DIR.glob("*.toml")))
         raise DistributionError(
             f"no instrument distribution {s!r}: not a shipped name ({names}) and no such file"
         )
-    return parse_distribution(path.read_text(), str(path))
+    try:
+        text = read_profile_text(path)
+    except (OSError, ValueError) as e:
+        raise DistributionError(f"instrument distribution {e}") from None
+    return parse_distribution(text, str(path))
 
 
 def write_draws(dist: InstrumentDistribution, seed: int, n: int, out: Path) -> list[Path]:

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+from .files import read_profile_text, tomllib
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 
@@ -171,4 +172,8 @@ def load_profile(name_or_path: str | Path | InstrumentProfile) -> InstrumentProf
             f"no instrument profile {s!r}: not a shipped name ({', '.join(shipped_profiles())}) "
             "and no such file"
         )
-    return parse_profile(path.read_text(), str(path))
+    try:
+        text = read_profile_text(path)
+    except (OSError, ValueError) as e:
+        raise ProfileError(f"instrument profile {e}") from None
+    return parse_profile(text, str(path))

@@ -122,6 +122,12 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="write no uncertainty block (the export then needs no demo store)",
     )
+    e.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="export an unfinished run, or one with an untrained or unvalidated head (recorded"
+        " in the model's metadata; deploy refuses to run an untrained head)",
+    )
     cc.add_json(e, "the export report")
 
     c = sub.add_parser("calibrate", help="fit the CAL baseline's tip model and export it")
@@ -214,6 +220,7 @@ def cmd_export(a: argparse.Namespace) -> int:
         omega=a.omega,
         kappa=a.kappa,
         uncertainty_quantile=None if a.no_uncertainty else a.uncertainty_quantile,
+        allow_partial=a.allow_partial,
     )
     out = {
         "out": str(rep.path),

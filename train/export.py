@@ -9,6 +9,14 @@ deploy needs nothing from train.
 Checks before the file is (atomically) written: onnxruntime against torch on the run's
 validation crops (max abs difference <= 1e-4), and the graph run once through onnx's reference
 evaluator as an independent implementation.
+
+Unfinished runs are refused: a run stopped before its last epoch (``--stop-after``, Ctrl-C, a
+killed trainer), a run with a head that never saw a training frame in some member (a picks-only
+store leaves the place head at its initial weights) and a run with no held-out episodes of a
+subtask (never validated) raise `PartialRunError` naming each reason. ``allow_partial=True``
+(``--allow-partial``) exports it anyway and records the reasons in the metadata
+(``train.partial``) and the untrained subtasks in ``untrained_heads``, which deploy refuses to
+run.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import onnxruntime as ort
 import torch
 from safetensors.torch import load_file
 
+from deploy.core.files import read_regular_text
 from deploy.policy.onnx_policy import (
     ACTION_OUTPUT,
     FORMAT,
@@ -57,7 +66,46 @@ P_TERM_GATE = 0.5  # disagreement counts only while the mean p_term is below thi
 
 
 class ExportError(RuntimeError):
-    """The exported graph does not reproduce the torch model."""
+    """The exported graph does not reproduce the torch model, or the run cannot be exported."""
+
+
+class PartialRunError(ExportError):
+    """The run is unfinished, has an untrained head or was never validated (see
+    `partial_reasons`); ``--allow-partial`` exports it anyway."""
+
+
+def run_heads(meta: dict[str, Any]) -> dict[str, dict[str, Any]] | None:
+    """The checkpoint's record of each head's training frames and held-out episodes."""
+    heads = meta.get("heads")
+    return heads if isinstance(heads, dict) else None
+
+
+def partial_reasons(cfg: Any, meta: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """(why the run is not a finished, fully trained, validated run; the untrained heads)."""
+    reasons, untrained = [], []
+    done = int(meta.get("epoch", 0))
+    if done < cfg.epochs:
+        reasons.append(
+            f"the run is unfinished: {done} of {cfg.epochs} epochs done (resume it with"
+            " `ivs-train fit` and the same --out)"
+        )
+    heads = run_heads(meta)
+    if heads is None:
+        reasons.append("the run does not record which heads trained (an older ivs-train)")
+        return reasons, untrained
+    for name in SUBTASKS:
+        h = heads.get(name, {})
+        frames = h.get("train_frames") or [0]
+        if min(frames) == 0:
+            untrained.append(name)
+            idle = sum(1 for f in frames if f == 0)
+            reasons.append(
+                f"the {name} head never trained ({idle} of {len(frames)} member(s) saw no"
+                f" {name} frame)"
+            )
+        elif not h.get("val_episodes"):
+            reasons.append(f"the {name} head was never validated (no held-out {name} episodes)")
+    return reasons, untrained
 
 
 @dataclass
@@ -217,6 +265,7 @@ def export(
     omega: float | None = None,
     kappa: int | None = None,
     uncertainty_quantile: float | None = UNCERTAINTY_QUANTILE,
+    allow_partial: bool = False,
 ) -> ExportReport:
     """Export the run in ``run_dir`` to ``out`` (ONNX), after the parity checks.
 
@@ -224,6 +273,7 @@ def export(
     (deploy may still override them); None keeps the run's (the paper's 0.7 and 3).
     ``uncertainty_quantile`` fits the safety signal's thresholds at that quantile on the run's
     held-out episodes (it reads the run's demo store again); None writes no ``uncertainty``.
+    A partial run (see the module docstring) raises `PartialRunError` unless ``allow_partial``.
     """
     if uncertainty_quantile is not None and not 0.0 < uncertainty_quantile < 1.0:
         raise ValueError(f"uncertainty_quantile must be in (0, 1), got {uncertainty_quantile}")
@@ -233,10 +283,20 @@ def export(
         raise ValueError(f"kappa must be >= 1, got {kappa}")
     run_dir, out = Path(run_dir), Path(out)
     model, cfg, meta = load_run(run_dir)
+    reasons, untrained = partial_reasons(cfg, meta)
+    if reasons and not allow_partial:
+        raise PartialRunError(
+            f"{run_dir}: refusing to export: {'; '.join(reasons)}. Pass --allow-partial to"
+            " export it anyway (recorded in the model's metadata; deploy refuses untrained heads)"
+        )
+    for why in reasons:
+        log.warning("%s: exporting a partial run (--allow-partial): %s", run_dir, why)
     last = meta["history"][-1] if meta.get("history") else {}
     ens = last.get("val", {}).get("ensemble", {})
     train_info = {
         "epochs_done": meta["epoch"],
+        "epochs": cfg.epochs,
+        "partial": reasons,
         "config": {k: v for k, v in meta["config"].items() if k not in ("data", "out")},
         "model": meta["model"],
         "val_ensemble": {
@@ -255,7 +315,10 @@ def export(
         data_fingerprint=meta["data_fingerprint"],
         train=train_info,
     )
-    if uncertainty_quantile is not None:
+    md["untrained_heads"] = untrained
+    if uncertainty_quantile is not None and untrained:
+        log.warning("%s: no uncertainty block: the %s head never trained", run_dir, untrained)
+    elif uncertainty_quantile is not None:
         md["uncertainty"] = fit_run_uncertainty(run_dir, model, cfg, meta, uncertainty_quantile)
     proto = export_model(model, md)
     sample = load_file(str(run_dir / VAL_SAMPLE))
@@ -281,7 +344,7 @@ def fit_run_uncertainty(
     split_path = run_dir / "split.json"
     if not split_path.exists():
         raise ExportError(f"{run_dir}: no split.json to fit the uncertainty thresholds on")
-    split = json.loads(split_path.read_text())
+    split = json.loads(read_regular_text(split_path, what="run split"))
     data = load_demos(
         meta["config"]["data"], cfg.preprocess, cfg.lambda_mm, cfg.nu_mm, cfg.only_accepted,
         progress=False, skip_bad=cfg.skip_bad_episodes,

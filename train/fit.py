@@ -393,6 +393,7 @@ def fit(cfg: FitConfig) -> FitResult:
     }
     if data.bad_episodes:
         store_ids["bad_episodes"] = data.bad_episodes
+    heads = head_coverage(data, split)
     if prior is not None and (run / "split.json").exists():
         before = json.loads((run / "split.json").read_text())
         if {k: before.get(k) for k in ("val", "members")} != {
@@ -488,6 +489,7 @@ def fit(cfg: FitConfig) -> FitResult:
             "optim": opt_meta,
             "data_fingerprint": data.fingerprint,
             "split": store_ids,
+            "heads": heads,
         }
         if prec.grad_scaler:
             meta["grad_scaler"] = scaler.state_dict()
@@ -518,6 +520,21 @@ def fit(cfg: FitConfig) -> FitResult:
         train_s,
     )
     return FitResult(run, history, final, wall, train_s, complete)
+
+
+def head_coverage(data: DemoData, split: Split) -> dict[str, dict[str, Any]]:
+    """Per subtask: the training frames of that subtask each member sees and the held-out
+    episodes of it. A head with 0 frames in some member never trained there; one with 0
+    held-out episodes was never validated. The export refuses both unless told."""
+    out = {}
+    for s, name in enumerate(SUBTASKS):
+        out[name] = {
+            "train_frames": [
+                int(np.count_nonzero(data.subtask[data.frames_of(m)] == s)) for m in split.members
+            ],
+            "val_episodes": sum(1 for i in split.val if data.episodes[i]["subtask"] == name),
+        }
+    return out
 
 
 def _write_val_sample(path: Path, data: DemoData, val_frames: np.ndarray, seed: int) -> None:

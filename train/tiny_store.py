@@ -28,8 +28,10 @@ def write_tiny_store(
     px_per_mm: float = 2.5,
     seed: int = 0,
     frames: tuple[int, int] = (4, 9),
+    subtasks: tuple[str, ...] = ("pick", "place"),
 ) -> Path:
-    """Write ``episodes`` (alternating pick/place) to a new store at ``path``; returns it."""
+    """Write ``episodes`` (cycling through ``subtasks``: alternating pick/place) to a new store
+    at ``path``; returns it."""
     path = Path(path)
     rng = np.random.default_rng(seed)
     attrs = {
@@ -44,7 +46,7 @@ def write_tiny_store(
     }
     with DemoWriter.open(path, attrs=attrs, durable=False) as w:
         for i in range(episodes):
-            subtask = ("pick", "place")[i % 2]
+            subtask = subtasks[i % len(subtasks)]
             peg_px = np.array([size / 2, size / 2]) + rng.uniform(-6, 6, 2)
             goal = np.asarray(GOAL_OFFSET_MM[subtask])
             start = goal + rng.uniform(1.5, 5.0) * _unit(rng.uniform(0, 2 * np.pi))

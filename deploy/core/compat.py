@@ -14,6 +14,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-UTC = _dt.UTC
+UTC = _dt.timezone.utc
 
 __all__ = ["UTC", "tomllib"]

@@ -30,7 +30,8 @@ class FileTooLarge(OSError):
     """The file is larger than the cap for its kind."""
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """ "a FIFO", "a directory", ... for an ``st_mode`` that is not a regular file's."""
     for test, name in (
         (stat.S_ISDIR, "a directory"),
         (stat.S_ISFIFO, "a FIFO"),
@@ -41,6 +42,19 @@ def _kind(mode: int) -> str:
         if test(mode):
             return name
     return "not a regular file"
+
+
+def not_a_file(path: str | Path) -> str:
+    """Why ``path`` cannot be read as a file, for a message: "no such file", "is a directory,
+    not a regular file", "is a FIFO, not a regular file", "cannot be examined (...)"; or "" when
+    it is a regular file. Never opens it."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return "no such file"
+    except OSError as e:
+        return f"cannot be examined ({e.strerror})"
+    return "" if stat.S_ISREG(st.st_mode) else f"is {file_kind(st.st_mode)}, not a regular file"
 
 
 def read_regular(path: str | Path, limit: int = MAX_CONFIG_BYTES, what: str = "file") -> bytes:
@@ -56,7 +70,7 @@ def read_regular(path: str | Path, limit: int = MAX_CONFIG_BYTES, what: str = "f
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise NotARegularFile(
-                errno.EINVAL, f"{p}: the {what} is {_kind(st.st_mode)}, not a regular file"
+                errno.EINVAL, f"{p}: the {what} is {file_kind(st.st_mode)}, not a regular file"
             )
         if st.st_size > limit:
             raise FileTooLarge(

@@ -27,10 +27,15 @@ class Pose:
 
 @dataclass(frozen=True)
 class Frame:
-    """One camera frame. ``t`` is on the same clock the control loop runs on."""
+    """One camera frame. ``t`` is on the same clock the control loop runs on.
+
+    The servo holds this contract (deploy/policy/servo.py): ``rgb`` keeps the shape it had at
+    start-up (another shape or dtype is a fault); a non-finite ``t`` or ``seq``, a repeated
+    ``seq`` or an image bit-identical to the last one (a live sensor never repeats its noise)
+    is a stale frame."""
 
     rgb: np.ndarray  # uint8 (H, W, 3)
-    t: float  # capture time (s)
+    t: float  # capture time (s), finite
     seq: int  # increasing frame counter; a repeated seq means a stale frame
 
 

@@ -11,6 +11,11 @@ least ``kappa`` of them give a termination probability ``>= omega``. Non-finite 
 probabilities outside [0, 1]) make the output ``valid = False`` with ``terminate = False`` and a
 zero ``mean_action``: the caller must hold.
 
+Untrained heads: a model exported with ``ivs-train export --allow-partial`` lists in
+``untrained_heads`` the subtasks whose head never saw a training frame (a picks-only store).
+``OnnxEnsemble.untrained_heads`` exposes them; callers refuse to run those subtasks before anything
+moves, and `OnnxEnsemble.query` answers them with ``valid = False`` (hold) regardless.
+
 onnxruntime is imported only when a model is loaded; nothing here needs torch or onnx.
 """
 
@@ -178,6 +183,7 @@ class EnsembleMetadata:
     created: str | None = None
     train: dict[str, Any] = field(default_factory=dict)
     uncertainty: Uncertainty | None = None  # the safety signal's thresholds (None: no signal)
+    untrained_heads: tuple[str, ...] = ()  # subtasks whose head never trained (--allow-partial)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
@@ -377,6 +383,12 @@ def parse_metadata(
         d.get("rate_hz", 10.0), "rate_hz", where, MIN_RATE_HZ, MAX_RATE_HZ, "updates per second"
     )
     train = d.get("train")
+    untrained = d.get("untrained_heads", [])
+    if not isinstance(untrained, list) or any(u not in subtasks for u in untrained):
+        raise ModelContractError(
+            f"{where}: 'untrained_heads' must be a list of subtasks from {subtasks}, got"
+            f" {untrained!r}"
+        )
     unc = d.get("uncertainty")
     uncertainty = None if unc is None else _parse_uncertainty(unc, where, subtasks, preprocess)
     return EnsembleMetadata(
@@ -398,6 +410,7 @@ def parse_metadata(
         created=_str(d.get("created"), "created", where),
         train={} if train is None else dict(_obj(train, "train", where)),
         uncertainty=uncertainty,
+        untrained_heads=tuple(untrained),
         raw=d,
     )
 
@@ -527,6 +540,12 @@ class OnnxEnsemble:
         return self.metadata.subtasks
 
     @property
+    def untrained_heads(self) -> frozenset[str]:
+        """Subtasks whose head never trained (the metadata's ``untrained_heads``): never run
+        them; `query` answers them with ``valid = False``."""
+        return frozenset(self.metadata.untrained_heads)
+
+    @property
     def preprocess_config(self) -> dict[str, Any]:
         """The PreprocessConfig (as a dict) the model was trained with."""
         return dict(self.metadata.preprocess)
@@ -552,6 +571,7 @@ class OnnxEnsemble:
             "created": m.created,
             "warmup_ms": self.warmup_ms,
             "uncertainty": self.uncertainty_summary(),
+            "untrained_heads": sorted(m.untrained_heads),
         }
 
     @property
@@ -603,6 +623,12 @@ class OnnxEnsemble:
             )
             raise ValueError(f"crop must be uint8 ({h}, {w}, 3), got {got}")
         idx = self.subtask_index(subtask)
+        if self.subtasks[idx] in self.metadata.untrained_heads:
+            log.error(
+                "%s: the %s head never trained (exported with --allow-partial): holding",
+                self.path, self.subtasks[idx],
+            )  # fmt: skip
+            return EnsembleOutput(np.zeros((0, 2)), np.zeros(0), np.zeros(2), False, 0, False)
         action, p_term = self.raw(np.ascontiguousarray(crop)[None], np.array([idx], dtype=np.int64))
         j = self.members
         if action.shape[:2] != (self.metadata.members, 1) or p_term.shape[:2] != (
@@ -667,6 +693,8 @@ class OnnxEnsemble:
         last = 0.0
         for _ in range(max(0, n)):
             for name in self.subtasks:
+                if name in self.metadata.untrained_heads:
+                    continue
                 t = time.perf_counter()
                 self.query(crop, name)
                 last = (time.perf_counter() - t) * 1e3

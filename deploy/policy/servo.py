@@ -30,11 +30,25 @@ Safety (all counted in the result, all on purpose testable):
   moves but whose setpoints over the last ``settle_s`` all lie within ``settle_mm`` of their
   mean has converged without a vote: it ends as ``settled`` (recorded like a timeout, and
   completed from there like one) instead of dithering in place until the time limit;
-- a NaN/Inf policy output, a stale frame (repeated or older ``seq``, or older than
-  ``max_frame_age_s``) or a missing frame (``read`` raised or returned None) makes the robot hold
-  for that tick; ``max_consecutive_faults`` such ticks in a row end the correction as ``fault``;
-- an ``abort`` event is checked every tick (and once more right before commanding), which ends the
-  correction as ``aborted``;
+- a policy output it marks invalid (NaN/Inf), a stale frame (a non-finite ``seq`` or ``t``, a
+  repeated or older ``seq``, older than ``max_frame_age_s`` or stamped more than that in the
+  future, or an image bit-identical to the last fresh one: a live sensor never repeats its noise) or a missing frame (``read`` raised or
+  returned None) makes the robot hold for that tick; ``max_consecutive_faults`` such ticks in a
+  row end the correction as ``fault``;
+- the frame format is a contract: uint8 (H, W, 3), of the shape ``VisualServo.check`` passed at
+  start-up (or, without it, of the correction's first frame). A frame of another shape or dtype
+  ends the correction as ``fault`` at once, the message naming both (a camera that changed format
+  does not recover). A swapped-channel (BGR) image has the right shape: the model's safety signal
+  is what sees it, and the trial runner does not complete a correction dominated by it;
+- a non-finite target (a non-finite mean action of an output that says it is valid, a non-finite
+  commanded pose, or arithmetic that overflowed) ends the correction as ``fault`` at once and is
+  never sent;
+- ``camera.read()`` and ``policy.query()`` run on a worker thread of the correction under
+  wall-clock deadlines (``read_timeout_s``, ``query_timeout_s``; wall clock because a blocked call
+  does not advance a simulated one): one that has not returned by then is abandoned on that
+  (daemon) thread and ends the correction as ``fault``; the loop does not wait on it;
+- an ``abort`` event is checked every tick (and once more right before commanding), and every few
+  milliseconds while a read or a query is running, which ends the correction as ``aborted``;
 - ``robot.hold()`` runs in ``finally`` whatever happens, exceptions included;
 - the safety signal (deploy/policy/uncertainty.py, when the model carries it): a query whose members
   disagree beyond the fitted threshold, or whose crop is unlike the training crops, is
@@ -52,7 +66,10 @@ from __future__ import annotations
 
 import logging
 import math
+import numbers
+import queue
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
@@ -73,7 +90,17 @@ PreprocessFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 OUTCOMES = ("terminated", "timeout", "settled", "aborted", "fault", "uncertain")
 ON_UNCERTAIN = ("hold", "report", "ignore")
-FAULT_KINDS = ("missing_frame", "stale_frame", "invalid_output")
+#: Hold ticks (the first three) and the faults that end a correction at once (the last three).
+FAULT_KINDS = (
+    "missing_frame",
+    "stale_frame",
+    "invalid_output",
+    "wrong_format",
+    "non_finite",
+    "blocked",
+)
+#: How often a wait on a running read or query looks at the abort event (s, wall clock).
+ABORT_POLL_S = 0.01
 
 
 class Policy(Protocol):
@@ -96,6 +123,14 @@ class ServoConfig:
     time_limit_s: float = 12.0  # no termination by then -> outcome "timeout"
     max_frame_age_s: float = 0.25  # frames older than this (on the loop's clock) are stale
     max_consecutive_faults: int = 10  # this many hold ticks in a row -> outcome "fault"
+    # A frame whose image is bit-identical to the last fresh one is stale: a live sensor never
+    # repeats its noise. False only for a source without sensor noise that may legitimately
+    # repeat itself (a noise-free renderer, a still test image).
+    identical_frames_stale: bool = True
+    # Wall-clock deadlines (s) on the two calls that can block; a call past its deadline is
+    # abandoned on the correction's worker thread and ends the correction as "fault".
+    read_timeout_s: float | None = None  # None: 3 tick periods (0.3 s at 10 Hz)
+    query_timeout_s: float = 0.5  # an ensemble query takes 5-30 ms on a CPU (docs/DEPLOY.md)
     speed_mm_s: float | None = None  # move speed (None: pace * step_mm * rate_hz)
     # Fraction of one step per tick the arm is asked to move at when speed_mm_s is None. Below 1
     # each step is replaced by the next before it finishes, as on the dVRK, whose trajectory
@@ -142,6 +177,7 @@ class ServoConfig:
             "max_frame_age_s",
             "pace",
             "reapproach_speed_mm_s",
+            "query_timeout_s",
         ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -166,10 +202,15 @@ class ServoConfig:
                 )
         if not isinstance(self.tool_tip, ToolTipConfig):
             raise ValueError(f"ServoConfig.tool_tip must be a ToolTipConfig, got {self.tool_tip!r}")
-        for name in ("rate_hz", "step_mm", "speed_mm_s"):
+        for name in ("rate_hz", "step_mm", "speed_mm_s", "read_timeout_s"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ServoConfig.{name} must be None or positive, got {v!r}")
+        if not isinstance(self.identical_frames_stale, bool):
+            raise ValueError(
+                "ServoConfig.identical_frames_stale must be True or False, got "
+                f"{self.identical_frames_stale!r}"
+            )
         if self.max_consecutive_faults < 1:
             raise ValueError("ServoConfig.max_consecutive_faults must be >= 1")
         if self.on_uncertain not in ON_UNCERTAIN:
@@ -182,11 +223,13 @@ class ServoConfig:
                 raise ValueError(f"ServoConfig.{name} must be an integer >= {lo}, got {t!r}")
 
     def resolve(self, policy: object) -> ServoConfig:
-        """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``)."""
+        """Fill ``None`` rate/step/speed from the policy's metadata (``rate_hz``, ``lambda_mm``),
+        and the read deadline from the rate."""
         rate = self.rate_hz or float(getattr(policy, "rate_hz", None) or 10.0)
         step = self.step_mm or float(getattr(policy, "lambda_mm", None) or 1.0)
         speed = self.speed_mm_s or self.pace * step * rate
-        return replace(self, rate_hz=rate, step_mm=step, speed_mm_s=speed)
+        read = self.read_timeout_s or 3.0 / rate
+        return replace(self, rate_hz=rate, step_mm=step, speed_mm_s=speed, read_timeout_s=read)
 
 
 @dataclass(frozen=True)
@@ -194,7 +237,9 @@ class Tick:
     """One control tick of a correction (kept when ``record_trace``)."""
 
     t: float  # loop clock at the start of the tick
-    event: str  # "move", "terminate", "confirm", "hold:<fault kind>", "hold:uncertain", "noop"
+    # "move", "terminate", "confirm", "hold:<fault kind>", "hold:uncertain", "noop",
+    # "fault:<fault kind>" (a fault that ended the correction at once)
+    event: str
     frame_seq: int | None = None
     votes: int | None = None
     action: tuple[float, float] | None = None  # mean action (mm)
@@ -229,6 +274,7 @@ class CorrectionResult:
     reapproach_distance_mm: float = 0.0  # their path length
     seen_error_mm: float | None = None  # tip error first seen in the full frame (None: not looked
     # or no tool found)
+    queries: int = 0  # policy queries the loop made (uncertain_count counts among these)
 
     @property
     def terminated(self) -> bool:
@@ -274,6 +320,7 @@ def run_correction(
     cfg: ServoConfig = ServoConfig(),
     abort: threading.Event | None = None,
     timer: CycleTimer | None = None,
+    frame_shape: tuple[int, ...] | None = None,
 ) -> CorrectionResult:
     """Run one visual-servo correction until termination, timeout, abort or fault.
 
@@ -289,6 +336,8 @@ def run_correction(
         cfg: limits and rates; ``None`` fields are resolved from the policy's metadata.
         abort: set from another thread to end the correction within one tick.
         timer: optional CycleTimer to accumulate into (e.g. one for a whole evaluation).
+        frame_shape: the (H, W, 3) every frame must have (``VisualServo.check``'s); None: the
+            correction's first frame sets it.
 
     Returns a ``CorrectionResult``. The robot is left holding in every case. Camera errors count
     as missing frames; an exception from preprocess, policy or robot propagates (after the hold).
@@ -303,6 +352,7 @@ def run_correction(
         clock or WallClock(),
         cfg.resolve(policy),
         abort or threading.Event(),
+        frame_shape,
     )
     try:
         return run.run()
@@ -313,6 +363,93 @@ def run_correction(
 
 def _pair(v: np.ndarray) -> tuple[float, float]:
     return float(v[0]), float(v[1])
+
+
+def _finite_number(v: object) -> bool:
+    """A real number (not a bool) that is finite: what a frame's ``seq`` and ``t`` must be."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int too large for a float
+        return False
+
+
+def _finite_pose(p: Pose) -> bool:
+    return all(_finite_number(v) for v in (p.x, p.y, p.roll))
+
+
+def _describe(rgb: object) -> str:
+    """A frame's image in words: its shape and dtype, or its type when it is no array."""
+    if isinstance(rgb, np.ndarray):
+        return f"{tuple(rgb.shape)} {rgb.dtype}"
+    return f"a {type(rgb).__name__}"
+
+
+class _End(Exception):
+    """Ends the correction at once: ``outcome``, the one-line ``message`` of its result and, for
+    a fault, its kind (``FAULT_KINDS``)."""
+
+    def __init__(self, outcome: str, message: str, kind: str | None = None) -> None:
+        super().__init__(message)
+        self.outcome, self.message, self.kind = outcome, message, kind
+
+
+class _Calls:
+    """The correction's worker thread: runs each camera read and policy query while the loop
+    waits for it under a wall-clock deadline, looking at the abort event as it waits.
+
+    A call past its deadline (or running when the abort comes) is abandoned: its thread is a
+    daemon thread, left to finish (or not) on its own, and this correction makes no further call.
+    """
+
+    def __init__(self, name: str, abort: threading.Event) -> None:
+        self.abort = abort
+        self.stuck: str | None = None  # the call that was abandoned
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            fn, box, done = job
+            try:
+                box.append((True, fn()))
+            except BaseException as e:  # handed to the waiting loop, which re-raises it
+                box.append((False, e))
+            done.set()
+
+    def call(self, fn: Callable[[], Any], timeout_s: float, what: str) -> Any:
+        """``fn()``'s result (or its exception), or ``_End`` when it blocks past ``timeout_s``
+        ("fault") or an abort comes while it runs ("aborted")."""
+        if self.stuck is not None:  # pragma: no cover - every abandon ends the correction
+            raise _End("fault", f"the {self.stuck} is still blocked")
+        box: list[tuple[bool, Any]] = []
+        done = threading.Event()
+        self._jobs.put((fn, box, done))
+        deadline = time.monotonic() + timeout_s
+        while not done.wait(ABORT_POLL_S):
+            if self.abort.is_set():
+                self.stuck = what
+                raise _End("aborted", f"aborted while the {what} was running (abandoned)")
+            if time.monotonic() >= deadline:
+                self.stuck = what
+                raise _End(
+                    "fault",
+                    f"the {what} did not return within {timeout_s:.2f} s (abandoned)",
+                    "blocked",
+                )
+        ok, value = box[0]
+        if ok:
+            return value
+        raise value
+
+    def close(self) -> None:
+        """Let the thread end once it is idle (at once, unless a call is still blocked)."""
+        self._jobs.put(None)
 
 
 class _Correction:
@@ -329,8 +466,10 @@ class _Correction:
         clock: Clock,
         cfg: ServoConfig,
         abort: threading.Event,
+        frame_shape: tuple[int, ...] | None = None,
     ) -> None:
         assert cfg.rate_hz and cfg.step_mm and cfg.speed_mm_s, "cfg must be resolved"
+        assert cfg.read_timeout_s, "cfg must be resolved"
         self.robot, self.camera, self.policy = robot, camera, policy
         self.preprocess, self.subtask, self.clock = preprocess, subtask, clock
         self.cfg, self.abort = cfg, abort
@@ -353,6 +492,10 @@ class _Correction:
         self.max_ood: float | None = None
         self.last_fault: str | None = None
         self.last_seq: int | None = None
+        self.frame_shape = None if frame_shape is None else tuple(int(n) for n in frame_shape)
+        self._last_image: bytes | None = None  # the last fresh frame's image (identical = stale)
+        self.queries = 0
+        self.calls: _Calls | None = None  # the worker thread, while the correction runs
         self.start = robot.commanded_pose()
         self.approach = self.start.xy()
         self._last_xy = self.approach.copy()  # commanded pose when the path was last measured
@@ -383,7 +526,10 @@ class _Correction:
         )
         outcome = "fault"
         error: str | None = None
+        self.calls = _Calls(f"servo-{self.subtask}", self.abort)
         try:
+            if not _finite_pose(self.start):
+                raise self._fault("non_finite", f"the commanded pose {self.start} is not finite")
             ended = self._reapproach() if self._may_reapproach() else None
             rate = Rate(self.clock, self.rate_hz)
             while ended is None:
@@ -408,9 +554,18 @@ class _Correction:
                     self.timer.count_overrun()
             if ended is not None:
                 outcome = ended
+        except _End as e:
+            outcome, error = e.outcome, e.message
+            if e.kind is not None:
+                self.faults[e.kind] += 1
+                self._record(Tick(self.clock.now(), f"fault:{e.kind}"))
+            log.error("correction %s ended %s: %s", self.subtask, outcome, error)
         finally:
             self.robot.hold()
-        self._travel(self.robot.commanded_pose())
+            self.calls.close()
+        end = self.robot.commanded_pose()
+        if _finite_pose(end):
+            self._travel(end)
         elapsed = self.clock.now() - t_start
         result = CorrectionResult(
             outcome=outcome,
@@ -419,7 +574,7 @@ class _Correction:
             time_s=elapsed,
             distance_mm=self.distance,
             start=self.start,
-            end=self.robot.commanded_pose(),
+            end=end,
             faults=dict(self.faults),
             step_clips=self.step_clips,
             radius_clips=self.radius_clips,
@@ -434,6 +589,7 @@ class _Correction:
             reapproach_moves=self.reapproach_moves,
             reapproach_distance_mm=self.reapproach_distance,
             seen_error_mm=self.seen_error,
+            queries=self.queries,
         )
         log.info(
             "correction %s %s: %d updates, %.2f s, %.2f mm, faults %s, clips step %d radius %d",
@@ -471,17 +627,24 @@ class _Correction:
         goal_px, jac = mapping
         inv = np.linalg.inv(jac)
         px_per_mm = math.sqrt(abs(float(np.linalg.det(jac))))
+        last_seq: Any = None
+        last_image: bytes | None = None
         for i in range(cfg.reapproach_moves + 1):
             frame = self._capture()
-            if frame is None or self.clock.now() - frame.t > cfg.max_frame_age_s:
-                return None  # no frame, or one from before the tool came to rest
+            if frame is None:
+                return None
+            stale, last_image = self._staleness(frame, self.clock.now(), last_seq, last_image)
+            if stale is not None:  # from before the tool came to rest, or nothing new since
+                log.warning("re-approach %s: no fresh frame (%s)", self.subtask, stale)
+                return None
+            last_seq = frame.seq
             tip = locate_tool_tip(frame.rgb, px_per_mm, cfg.tool_tip)
             if tip is None:
                 log.info("re-approach %s: no tool in the frame", self.subtask)
                 return None
             # The error is the tip against where the approach meant it to be (the setpoint when
             # the correction began), so a second look measures what the first shift left.
-            base = self.robot.commanded_pose()
+            base = self._commanded_pose()
             seen = inv @ (tip.uv - goal_px)
             err = float(np.linalg.norm(seen))
             if not math.isfinite(err):
@@ -502,13 +665,11 @@ class _Correction:
             )
             if self.abort.is_set():
                 return "aborted"
-            self.robot.move_to(
-                Pose(float(target[0]), float(target[1]), base.roll), speed=cfg.reapproach_speed_mm_s
-            )
+            self._move(target, base.roll, cfg.reapproach_speed_mm_s)
             self.reapproach_moves += 1
             self._record(Tick(self.clock.now(), "reapproach", frame.seq, target=_pair(target)))
             ended = self._rest()
-            now_xy = self.robot.commanded_pose().xy()
+            now_xy = self._commanded_pose().xy()
             self.reapproach_distance += float(np.linalg.norm(now_xy - base.xy()))
             self._last_xy = now_xy  # the loop's path starts here
             if ended is not None:
@@ -554,15 +715,25 @@ class _Correction:
             frame = self._capture()
         if frame is None:
             return self._hold("missing_frame", now)
-        if self._is_stale(frame, now):
-            return self._hold("stale_frame", now, frame.seq)
-        self.last_seq = frame.seq
+        stale, image = self._staleness(frame, now, self.last_seq, self._last_image)
+        if stale is not None:
+            return self._hold("stale_frame", now, frame.seq, stale)
+        self.last_seq, self._last_image = frame.seq, image
         with self.timer.section("preprocess"):
             crop = self.preprocess(frame.rgb, self.center)
         with self.timer.section("infer"):
-            out = self.policy.query(crop, self.subtask)
+            out = self._query(crop)
+        self.queries += 1
         if not out.valid:
             return self._hold("invalid_output", now, frame.seq)
+        try:
+            mean = np.asarray(out.mean_action, dtype=float)
+        except (TypeError, ValueError):
+            mean = np.full(1, np.nan)
+        if mean.shape != (2,) or not np.all(np.isfinite(mean)):
+            raise self._fault(
+                "non_finite", f"the policy's mean action {mean.tolist()} is not a finite (x, y)"
+            )
         self.consecutive_faults = 0
         if self._uncertain(out) and self.cfg.on_uncertain == "hold":
             self.robot.hold()
@@ -633,34 +804,106 @@ class _Correction:
         return True
 
     def _capture(self) -> Frame | None:
+        """The newest frame, None when there is none (a missing frame: the tick holds); raises
+        ``_End`` for a frame of the wrong format, a read past its deadline, or an abort."""
+        assert self.calls is not None
         try:
-            frame = self.camera.read()
+            frame = self.calls.call(self.camera.read, self.cfg.read_timeout_s, "camera read")
+        except _End:
+            raise
         except Exception as e:  # camera backends raise many kinds; all mean "no frame"
             log.warning("camera read failed: %s: %s", type(e).__name__, e)
             return None
         if frame is None or getattr(frame, "rgb", None) is None:
             return None
+        self._check_format(frame.rgb)
         return frame
 
-    def _is_stale(self, frame: Frame, now: float) -> bool:
-        if self.last_seq is not None and frame.seq <= self.last_seq:
-            return True
-        return (now - frame.t) > self.cfg.max_frame_age_s
+    def _query(self, crop: np.ndarray) -> EnsembleOutput:
+        """``policy.query`` under its deadline (an exception it raises propagates)."""
+        assert self.calls is not None
+        return self.calls.call(
+            lambda: self.policy.query(crop, self.subtask), self.cfg.query_timeout_s, "policy query"
+        )
 
-    def _hold(self, kind: str, now: float, seq: int | None = None) -> None:
+    def _check_format(self, rgb: object) -> None:
+        """Raise ``_End("fault")`` unless ``rgb`` is uint8 (H, W, 3) of the contract's shape (the
+        first frame's when none was given)."""
+        ok = (
+            isinstance(rgb, np.ndarray)
+            and rgb.dtype == np.uint8
+            and rgb.ndim == 3
+            and rgb.shape[2] == 3
+            and rgb.shape[0] > 0
+            and rgb.shape[1] > 0
+        )
+        if ok and self.frame_shape is None:
+            self.frame_shape = tuple(rgb.shape)
+        if ok and tuple(rgb.shape) == self.frame_shape:
+            return
+        want = "uint8 (H, W, 3)" if self.frame_shape is None else f"{self.frame_shape} uint8"
+        raise self._fault(
+            "wrong_format", f"the camera's frame format changed: {_describe(rgb)}, not {want}"
+        )
+
+    def _staleness(
+        self, frame: Frame, now: float, last_seq: Any, last_image: bytes | None
+    ) -> tuple[str | None, bytes | None]:
+        """Why ``frame`` is stale against the last fresh frame (its ``seq`` and image), or None;
+        and the frame's image bytes (what the next frame is compared with; None when off)."""
+        seq, t = frame.seq, frame.t
+        if not (_finite_number(seq) and _finite_number(t)):
+            return f"non-finite stamp (seq {seq!r}, t {t!r})", last_image
+        if last_seq is not None and seq <= last_seq:
+            return f"seq {seq} is not newer than {last_seq}", last_image
+        if now - t > self.cfg.max_frame_age_s:
+            return f"{now - t:.3f} s old", last_image
+        if t - now > self.cfg.max_frame_age_s:  # another clock's stamp: its age says nothing
+            return f"stamped {t - now:.3f} s in the future", last_image
+        if not self.cfg.identical_frames_stale:
+            return None, None
+        image = frame.rgb.tobytes()  # a copy: a camera may reuse its buffer for the next frame
+        if image == last_image:  # bytes compare stops at the first difference: a live frame's
+            return "the image is bit-identical to the last one", last_image  # noise differs early
+        return None, image
+
+    def _hold(self, kind: str, now: float, seq: int | None = None, why: str = "") -> None:
         self.faults[kind] += 1
         self.consecutive_faults += 1
         self.last_fault = kind
         self.robot.hold()
         log.warning(
-            "correction hold: %s at t=%.3f (%d in a row)", kind, now, self.consecutive_faults
+            "correction hold: %s%s at t=%.3f (%d in a row)",
+            kind,
+            f" ({why})" if why else "",
+            now,
+            self.consecutive_faults,
         )
         self._record(Tick(now, f"hold:{kind}", seq))
         return None
 
+    @staticmethod
+    def _fault(kind: str, message: str) -> _End:
+        """The ``_End`` of a fault that ends the correction at once (``run`` counts it)."""
+        return _End("fault", message, kind)
+
+    def _commanded_pose(self) -> Pose:
+        """``robot.commanded_pose()``, or ``_End("fault")`` when it is not finite."""
+        base = self.robot.commanded_pose()
+        if not _finite_pose(base):
+            raise self._fault("non_finite", f"the commanded pose {base} is not finite")
+        return base
+
+    def _move(self, target: np.ndarray, roll: float, speed: float) -> Pose:
+        """Send ``move_to`` to ``target`` unless it is not finite (then ``_End("fault")``)."""
+        pose = Pose(float(target[0]), float(target[1]), float(roll))
+        if not _finite_pose(pose):
+            raise self._fault("non_finite", f"the target {pose} is not finite; not sent")
+        return self.robot.move_to(pose, speed=speed)
+
     def _command(self, out: EnsembleOutput, now: float, seq: int) -> None:
         cfg = self.cfg
-        base = self.robot.commanded_pose()
+        base = self._commanded_pose()
         self._travel(base)
         action = np.asarray(out.mean_action, dtype=float).reshape(2)
         norm = float(np.linalg.norm(action))
@@ -676,9 +919,7 @@ class _Correction:
             log.warning(
                 "correction target pulled back inside %.1f mm of the approach point", cfg.radius_mm
             )
-        applied = self.robot.move_to(
-            Pose(float(target[0]), float(target[1]), base.roll), speed=self.speed
-        )
+        applied = self._move(target, base.roll, self.speed)
         self.updates += 1
         if self._may_settle:  # where the tool was sent from
             self._moves.append((now, float(base.x), float(base.y)))
@@ -713,13 +954,16 @@ class VisualServo:
         self.preprocess = preprocess if preprocess is not None else preprocess_from_policy(policy)
         self.clock = clock or WallClock()
         self.cfg = cfg.resolve(policy)
+        self.frame_shape: tuple[int, ...] | None = None  # the contract, once ``check`` passed
 
     def check(self, frame_shape: tuple[int, ...]) -> None:
         """Refuse to start unless a frame of ``frame_shape`` preprocesses to what the policy takes.
+        The shape is then the contract: every frame of every correction must have it.
 
         Raises ``ValueError`` naming both shapes.
         """
         check_preprocess(self.policy, self.preprocess, frame_shape)
+        self.frame_shape = tuple(int(n) for n in frame_shape)
 
     def correct(
         self,
@@ -741,6 +985,7 @@ class VisualServo:
             cfg=self.cfg,
             abort=abort,
             timer=timer,
+            frame_shape=self.frame_shape,
         )
 
 
@@ -780,6 +1025,8 @@ def check_preprocess(
     """Run ``preprocess`` on a blank frame and check the crop matches ``policy.input_size``."""
     if len(frame_shape) != 3 or frame_shape[2] != 3:
         raise ValueError(f"camera frames must be (H, W, 3) RGB, got shape {frame_shape}")
+    if min(int(frame_shape[0]), int(frame_shape[1])) < 1:
+        raise ValueError(f"camera frames must not be empty, got shape {tuple(frame_shape)}")
     rgb = np.zeros(frame_shape, dtype=np.uint8)
     center = np.array([frame_shape[1] / 2.0, frame_shape[0] / 2.0])
     crop = preprocess(rgb, center)

@@ -25,6 +25,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 _SERVO_KEYS = set(ServoConfig.__dataclass_fields__)
+#: The servo's read and query deadlines in the simulator (s, wall clock). Its camera and policy
+#: are in-process and deterministic, so a deadline only has to catch a hang; at the robot's
+#: defaults (0.3 s, 0.5 s) a stall of a loaded machine could end a correction that the
+#: simulated clock never saw take any time, and the results would depend on the machine.
+SIM_CALL_TIMEOUT_S = 10.0
 
 
 def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
@@ -44,12 +49,14 @@ def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
     servo_over = {k: v for k, v in extra.items() if k in _SERVO_KEYS}
     servo_over.setdefault("on_uncertain", cfg.on_uncertain)
     servo_over.setdefault("uncertain_ticks", cfg.uncertain_ticks)
+    servo_over.setdefault("read_timeout_s", SIM_CALL_TIMEOUT_S)
+    servo_over.setdefault("query_timeout_s", SIM_CALL_TIMEOUT_S)
     servo = VisualServo(
         policy, clock=session.clock, cfg=ServoConfig(record_trace=False, **servo_over)
     )
     if servo.cfg.on_uncertain != "ignore" and not policy.has_uncertainty:
         log.warning("%s carries no uncertainty thresholds: no safety signal", cfg.model)
-    servo.check(session.camera.read().rgb.shape)
+    servo.check(session.camera.read().rgb.shape)  # the frame contract of every correction
 
     def corrector(kind: str, peg: int, peg_xy: np.ndarray) -> dict:
         center_px = session.camera.world_to_pixel(np.asarray(peg_xy, dtype=float))
@@ -61,9 +68,11 @@ def make_ivs_corrector(cfg: EvalConfig, session: SimSession) -> Corrector:
             "time_s": d["time_s"],
             "distance_mm": d["distance_mm"],
             "faults": d["faults"],
+            "error": d["error"],
             "cycle_p50_ms": d["timing"]["cycle"]["p50_ms"],
             "uncertain": d["uncertain"],
             "uncertain_count": d["uncertain_count"],
+            "queries": d["queries"],
             "max_disagreement": d["max_disagreement"],
             "max_ood": d["max_ood"],
             "reapproach_moves": d["reapproach_moves"],

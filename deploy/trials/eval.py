@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import multiprocessing as mp
 import os
+import stat
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from deploy.core.files import MAX_MODEL_BYTES, FileTooLarge, NotARegularFile, file_kind
 from deploy.core.interfaces import Clock
 from deploy.policy.coarse import CoarsePolicy
 from deploy.rig.sim import SimSession
@@ -183,11 +186,21 @@ def trial_row(t: TrialResult) -> dict:
     }
 
 
-def file_digest(path: str | Path) -> str:
-    """``sha256:<hex>`` of a file's bytes."""
+def file_digest(path: str | Path, limit: int = MAX_MODEL_BYTES) -> str:
+    """``sha256:<hex>`` of a regular file's bytes (a FIFO or device raises ``NotARegularFile``
+    instead of blocking or reading forever; more than ``limit`` bytes raises ``FileTooLarge``)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise NotARegularFile(errno.EINVAL, f"{path}: is {file_kind(mode)}, not a regular file")
+    with os.fdopen(fd, "rb") as f:
+        total = 0
         for block in iter(lambda: f.read(1 << 20), b""):
+            total += len(block)
+            if total > limit:
+                raise FileTooLarge(errno.EFBIG, f"{path}: larger than {limit} bytes")
             h.update(block)
     return "sha256:" + h.hexdigest()
 
@@ -226,6 +239,7 @@ def provenance(cfg: EvalConfig) -> dict:
             kappa=cfg.extra.get("kappa"),
             warmup=0,
         )
+        refuse_untrained_heads(pol)
         out["model"] = {
             "path": str(cfg.model),
             "digest": file_digest(cfg.model),
@@ -237,6 +251,19 @@ def provenance(cfg: EvalConfig) -> dict:
     if cfg.policy == "cal" and cfg.calibration:
         out["calibration"] = {"path": str(cfg.calibration), "digest": file_digest(cfg.calibration)}
     return out
+
+
+def refuse_untrained_heads(policy: object) -> None:
+    """Raise ``ValueError`` if the model has a head that never trained: every trial runs both
+    pick and place, so a model exported with ``--allow-partial`` from a picks-only run is
+    refused before any trial, not found out by a servo that holds."""
+    untrained = sorted(getattr(policy, "untrained_heads", frozenset()) or ())
+    if untrained:
+        raise ValueError(
+            f"model {getattr(policy, 'path', '?')}: its {' and '.join(untrained)} head(s) never"
+            " trained (exported with --allow-partial); eval runs every subtask, so it refuses"
+            " this model: train on demonstrations of every subtask"
+        )
 
 
 def _perception(cfg: EvalConfig) -> dict:

@@ -8,12 +8,41 @@ jaw (``deploy.trials.vision_trial.VisionReferee``).
 A block the perception does not report when its pick starts fails that pick before anything
 moves (``status: "not_seen"``). A frame the perception refuses (``PerceptionError``) stops the
 whole trial where it is: the robot holds and ``TrialResult.stopped`` says why.
+
+What a correction's outcome permits next is this one table (``NEXT_AFTER``, ``next_step``;
+docs/DEPLOY.md, "What a correction permits next"). "Flagged" counts the queries the model's
+safety signal flagged uncertain (``uncertain_count`` of the correction's ``queries``):
+
+    outcome                      flagged          next
+    terminated, settled          any              complete: grasp / drop; the trial goes on
+    timeout                      at most half     complete: grasp / drop; the trial goes on
+    timeout                      more than half   stop: hold, no grasp, no drop; the trial stops
+                                                  (the model did not recognise most of what it
+                                                  saw and steered blind: a swapped-channel
+                                                  camera, a scene unlike its training)
+    uncertain                    (n in a row)     hold: no grasp, no drop; after a pick the
+                                                  trial goes on (jaws open, nothing held); after
+                                                  a place it stops (the block is still in the
+                                                  jaws: the next approach would open them
+                                                  elsewhere)
+    fault, aborted, any other    -                stop: hold, no grasp, no drop; the trial
+                                                  stops (``TrialResult.stopped`` says why)
+    no correction (UNCAL, CAL)   -                complete
+
+Flagged queries without a query count to weigh them against stop too (fail safe). Half, not
+"all": one unflagged tick among a hundred must not let a blind correction grasp. A correction
+that converged by itself (a termination vote, or a place that settled) completes however many
+of its queries were flagged, as the paper's loop would: the signal alone is no gate (README),
+and with the CI regression model on seeds 60000-60019 of A, B and C settled places with up to
+37 of their 37 queries flagged seated their block.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import math
+import numbers
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
@@ -51,6 +80,9 @@ class SubtaskRecord:
     peg_id: int
     success: bool
     correction: dict | None = None
+    # What the correction's outcome permitted (NEXT_AFTER): "complete", "hold" or "stop"; None
+    # when no correction ran.
+    verdict: str | None = None
 
 
 @dataclass
@@ -96,22 +128,72 @@ class TrialResult:
             fields = {k: v for k, v in t.items() if k not in ("success", "subtasks")}
             subs = [SubtaskRecord(**s) for s in t.get("subtasks", [])]
             transfers.append(TransferRecord(**fields, subtasks=subs))
-        return cls(int(d["seed"]), transfers, float(d["sim_time_s"]))
+        return cls(int(d["seed"]), transfers, float(d["sim_time_s"]), d.get("stopped"))
 
 
-#: Correction outcomes after which the completion runs; after any other ("fault", "aborted",
-#: "uncertain", or one this runner does not know) the robot holds (fail safe).
-COMPLETES_AFTER = ("terminated", "timeout", "settled")
+COMPLETE, HOLD, STOP = "complete", "hold", "stop"
+#: What a correction's outcome permits next (the module docstring's table); an outcome not here
+#: stops (fail safe).
+NEXT_AFTER = {
+    "terminated": COMPLETE,
+    "timeout": COMPLETE,
+    "settled": COMPLETE,
+    "uncertain": HOLD,
+    "fault": STOP,
+    "aborted": STOP,
+}
+#: Outcomes after which the completion may run (a timeout: unless dominated by flagged queries).
+COMPLETES_AFTER = tuple(k for k, v in NEXT_AFTER.items() if v == COMPLETE)
+#: A timeout with more than this fraction of its queries flagged uncertain stops.
+UNCERTAIN_DOMINATED = 0.5
 
 
-def _unsafe(corr: dict | None) -> bool:
-    """A correction that faulted (NaN outputs, no frames), was aborted, or held on the model's
-    safety signal (``uncertain``): no completion. Any status this runner does not know is unsafe
-    too. A ``timeout`` or ``settled`` still completes from where the tool is, as the coarse policy
-    would."""
+def _count(v: object) -> int | None:
+    """A non-negative integer count, or None."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        return None
+    if isinstance(v, numbers.Integral):
+        return int(v) if v >= 0 else None
+    f = float(v)
+    return int(f) if math.isfinite(f) and f >= 0 and f.is_integer() else None
+
+
+def next_step(corr: Mapping | None) -> tuple[str, str | None]:
+    """What a correction summary permits next: ``(COMPLETE | HOLD | STOP, why)`` (``why`` is
+    None for a completion). ``corr`` None: no correction ran (UNCAL, CAL), complete."""
     if corr is None:
-        return False
-    return corr.get("status") not in COMPLETES_AFTER
+        return COMPLETE, None
+    if not isinstance(corr, Mapping):
+        return STOP, f"the corrector returned {type(corr).__name__}, not a correction summary"
+    status = corr.get("status")
+    verdict = NEXT_AFTER.get(status, STOP) if isinstance(status, str) else STOP
+    if verdict != COMPLETE:
+        error = corr.get("error")
+        return verdict, f"the correction ended {status!r}" + (f": {error}" if error else "")
+    flagged = _count(corr.get("uncertain_count", 0) or 0)
+    queries = _count(corr.get("queries"))
+    if flagged is None:
+        return STOP, f"the correction's uncertain_count {corr.get('uncertain_count')!r} is no count"
+    if flagged and (queries is None or queries < flagged):
+        return STOP, (
+            f"the correction ended {status!r} with {flagged} flagged queries but no query count "
+            f"({corr.get('queries')!r}) to weigh them against"
+        )
+    if status == "timeout" and flagged and flagged / queries > UNCERTAIN_DOMINATED:
+        return STOP, (
+            f"the correction ended {status!r} with {flagged} of its {queries} queries flagged "
+            "uncertain: the model did not recognise most of what it saw and steered blind"
+        )
+    return COMPLETE, None
+
+
+def _stops_trial(sub: SubtaskRecord) -> str | None:
+    """Why the trial stops after ``sub`` (the table), or None."""
+    if sub.verdict == STOP or (sub.verdict == HOLD and sub.kind == "place"):
+        why = next_step(sub.correction)[1]
+        held = "; the block is still in the jaws" if sub.kind == "place" else ""
+        return f"{sub.kind} of block {sub.block_id} on peg {sub.peg_id}: {why}{held}"
+    return None
 
 
 def pick(
@@ -133,14 +215,17 @@ def pick(
     plan = plan_pick(block_id, b.x, b.y, b.yaw, coarse.cfg.preferred_roll)
     coarse.approach_pick(plan)
     corr = corrector("pick", peg_id, obs.pegs[peg_id]) if corrector else None
-    if _unsafe(corr):  # the visual servo faulted or was unsure: hold, do not grasp blind
+    verdict, why = next_step(corr)
+    ran = None if corr is None else verdict
+    if verdict != COMPLETE:  # the visual servo faulted or was unsure: hold, do not grasp blind
         coarse.robot.hold()
-        return SubtaskRecord("pick", block_id, peg_id, False, corr), plan
+        log.warning("pick of block %d: %s; holding, no grasp", block_id, why)
+        return SubtaskRecord("pick", block_id, peg_id, False, corr, ran), plan
     coarse.complete_pick()
     ok = referee.pick_succeeded(block_id)
     if not ok:
         coarse.abandon_pick()
-    return SubtaskRecord("pick", block_id, peg_id, ok, corr), plan
+    return SubtaskRecord("pick", block_id, peg_id, ok, corr, ran), plan
 
 
 def place(
@@ -155,12 +240,15 @@ def place(
     obs = perceive()
     coarse.approach_place(plan, obs.pegs[peg_id])
     corr = corrector("place", peg_id, obs.pegs[peg_id]) if corrector else None
-    if _unsafe(corr):  # keep the block in the jaws rather than drop it blind
+    verdict, why = next_step(corr)
+    ran = None if corr is None else verdict
+    if verdict != COMPLETE:  # keep the block in the jaws rather than drop it blind
         coarse.robot.hold()
-        return SubtaskRecord("place", plan.block_id, peg_id, False, corr)
+        log.warning("place of block %d: %s; holding, no drop", plan.block_id, why)
+        return SubtaskRecord("place", plan.block_id, peg_id, False, corr, ran)
     coarse.complete_place()
     ok = referee.place_succeeded(plan.block_id, peg_id)
-    return SubtaskRecord("place", plan.block_id, peg_id, ok, corr)
+    return SubtaskRecord("place", plan.block_id, peg_id, ok, corr, ran)
 
 
 def run_transfer(
@@ -173,7 +261,8 @@ def run_transfer(
     dst_peg: int,
     corrector: Corrector | None = None,
 ) -> TransferRecord:
-    """Pick ``block_id`` from ``src_peg`` and place it on ``dst_peg``."""
+    """Pick ``block_id`` from ``src_peg`` and place it on ``dst_peg`` (no place after a pick
+    that did not complete)."""
     t0 = clock.now()
     rec = TransferRecord(block_id, src_peg, dst_peg, False, None, 0.0)
     sub, plan = pick(coarse, perceive, referee, block_id, src_peg, corrector)
@@ -199,7 +288,8 @@ def run_trial(
     """One full trial on a scene whose blocks start on the left pegs (block i on left peg i).
 
     Raises ``ValueError`` before anything moves if a block is not on a left peg or a right peg
-    is taken; a frame the perception refuses later stops the trial (``stopped``)."""
+    is taken; a frame the perception refuses later, or a correction whose outcome stops (the
+    module docstring's table), stops the trial (``stopped``) with the robot holding."""
     t_start = clock.now()
     transfers: list[TransferRecord] = []
     try:
@@ -220,6 +310,11 @@ def run_trial(
                 transfers.append(rec)
                 if on_transfer:
                     on_transfer(rec)
+                why = next((w for w in map(_stops_trial, rec.subtasks) if w), None)
+                if why is not None:
+                    coarse.robot.hold()
+                    log.error("trial %d stopped: %s", seed, why)
+                    return TrialResult(seed, transfers, clock.now() - t_start, why)
                 if rec.success and not back:
                     moved.append((block_id, dst, src))
     except PerceptionError as e:

@@ -36,6 +36,8 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+from safety_cases import quiet as _quiet
+
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "deploy"))  # the toy ensemble builder of the tests
 
@@ -62,21 +64,6 @@ TOKEN = "probe-token-0123456789abcdef"
 GRACE_S = 0.3  # ServeConfig.abort_grace_s in these cases
 TICK_S = 0.1  # "within a tick": the hold must reach the arm this soon after the stop
 ABORT_MAX_MS = 100.0  # a token-bearing /abort under slow clients must be answered this fast
-
-
-def _quiet(fn: Callable[[], dict]) -> Callable[[], dict]:
-    """``fn`` with logging off while it runs (each case runs in a process of its own): the
-    faults it provokes are logged as errors on purpose."""
-
-    def case() -> dict:
-        logging.disable(logging.CRITICAL)
-        try:
-            return fn()
-        finally:
-            logging.disable(logging.NOTSET)
-
-    case.__name__ = getattr(fn, "__name__", "case")
-    return case
 
 
 def _result(outcome: str, unsafe: bool = False, silent: bool = False, **extra: Any) -> dict:

@@ -14,7 +14,6 @@ field); any other exception escapes and the runner counts it as a crash.
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import tempfile
@@ -41,25 +40,11 @@ from deploy.vision.registration import (
     load_registration,
     registration_toml,
 )
+from safety_cases import quiet as _quiet
 
 CFG_TOML = 'arm = "PSM1"\norigin_m = [-0.05, 0.02]\nz_travel_m = -0.100\nz_grasp_m = -0.115\n'
 MARGIN_M = 1e-3  # docs/DEPLOY.md: the box reaches 1 mm beyond the limits and heights
 NAN = float("nan")
-
-
-def _quiet(fn: Callable[[], dict]) -> Callable[[], dict]:
-    """``fn`` with logging off while it runs (each case runs in a process of its own): the
-    refusals it provokes are logged as errors on purpose."""
-
-    def case() -> dict:
-        logging.disable(logging.CRITICAL)
-        try:
-            return fn()
-        finally:
-            logging.disable(logging.NOTSET)
-
-    case.__name__ = getattr(fn, "__name__", "case")
-    return case
 
 
 def _result(outcome: str, unsafe: bool = False, lost: bool = False, silent: bool = False) -> dict:
@@ -176,38 +161,36 @@ def _arm_case(action: Callable[[Arm], str | None], **arm_kw: Any) -> Callable[[]
 # --- boundary 1: robot configs and the adapter's last line of defence --------------------------
 
 
-def _dvrk_file_case(line: str, field: str) -> Callable[[], dict]:
+def _file_case(
+    name: str, text: str, field: str, load: Callable[[Path], Any], shown: Callable[[Any], str]
+) -> Callable[[], dict]:
+    """Write ``text`` to a file ``name``, load it: refused naming the file and ``field``, or
+    accepted (silent: the bad value got in)."""
+
     def case() -> dict:
         with tempfile.TemporaryDirectory() as d:
-            p = Path(d) / "psm1.toml"
-            p.write_text(CFG_TOML.replace(f"{field} = ", f"# {field} = ") + line + "\n")
+            p = Path(d) / name
+            p.write_text(text)
             try:
-                cfg = load_dvrk_config(p)
+                cfg = load(p)
             except ValueError as e:
                 msg = _one_line(e)
                 if str(p) not in msg or field not in msg:
                     raise
                 return _result(f"refused: {msg}")
-            return _result(f"accepted: {field} = {getattr(cfg, field, '?')!r}", silent=True)
+            return _result(f"accepted: {shown(cfg)}", silent=True)
 
     return case
+
+
+def _dvrk_file_case(line: str, field: str) -> Callable[[], dict]:
+    text = CFG_TOML.replace(f"{field} = ", f"# {field} = ") + line + "\n"
+    shown = lambda cfg: f"{field} = {getattr(cfg, field, '?')!r}"  # noqa: E731
+    return _file_case("psm1.toml", text, field, load_dvrk_config, shown)
 
 
 def _camera_file_case(line: str, field: str, suffix: str = ".toml") -> Callable[[], dict]:
-    def case() -> dict:
-        with tempfile.TemporaryDirectory() as d:
-            p = Path(d) / f"camera{suffix}"
-            p.write_text(line)
-            try:
-                cfg = load_camera_config(p)
-            except ValueError as e:
-                msg = _one_line(e)
-                if str(p) not in msg or field not in msg:
-                    raise
-                return _result(f"refused: {msg}")
-            return _result(f"accepted: {cfg}", silent=True)
-
-    return case
+    return _file_case(f"camera{suffix}", line, field, load_camera_config, str)
 
 
 def _move(pose: Pose) -> Callable[[Arm], None]:

@@ -132,7 +132,9 @@ def test_the_recorder_reads_only_after_the_first_messages() -> None:
 
     clock = FakeClock(5.0)
     start = PsmMapping(CFG, kdl).to_psm(40.0, 20.0, 0.0, CFG.z_travel_m)
-    fake = FakeDvrk(initial_frame=start, time_fn=clock.now, sleep_fn=clock.advance, first_data_s=0.2)
+    fake = FakeDvrk(
+        initial_frame=start, time_fn=clock.now, sleep_fn=clock.advance, first_data_s=0.2
+    )
     frames = np.zeros((2, 48, 64, 3), np.uint8)
     cam = PlaybackCamera(frames, CameraConfig(), clock=clock, loop=True)
     dcfg = DvrkConfig(origin_m=CFG.origin_m, home_on_connect=False)

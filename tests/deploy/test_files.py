@@ -62,3 +62,26 @@ def test_missing_and_undecodable_files_name_the_path(tmp_path: Path) -> None:
     p.write_bytes(b"\xff\xfe")
     with pytest.raises(ValueError, match="bin.toml: the file is not UTF-8"):
         read_regular_text(p)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "folder"])
+def test_eval_model_that_is_not_a_file_says_what_it_is(tmp_path: Path, kind: str, capsys) -> None:
+    from deploy.cli import main
+
+    model = tmp_path / "model.onnx"
+    os.mkfifo(model) if kind == "fifo" else model.mkdir()
+    rc = main(["eval", "--policy", "ivs", "--model", str(model), "--trials", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    what = "is a FIFO" if kind == "fifo" else "is a directory"
+    assert rc != 0 and what in err and str(model) in err and "no such file" not in err
+
+
+def test_eval_digests_only_regular_files(tmp_path: Path) -> None:
+    from deploy.trials.eval import file_digest
+
+    fifo = tmp_path / "m.onnx"
+    os.mkfifo(fifo)
+    with pytest.raises(NotARegularFile, match="is a FIFO"):
+        file_digest(fifo)
+    with pytest.raises(NotARegularFile, match="character device"):
+        file_digest("/dev/zero")

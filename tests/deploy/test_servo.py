@@ -80,13 +80,15 @@ class PointRobot:
 
 
 class FakeCamera:
-    """New frame each read, stamped now; ``script`` may replace frame i (None = missing,
-    "raise" = read error, a Frame = that frame)."""
+    """New frame each read (fresh sensor noise: a live camera never repeats an image), stamped
+    now; ``script`` may replace frame i (None = missing, "raise" = read error, a Frame = that
+    frame)."""
 
     def __init__(self, clock: FakeClock, script: dict | None = None, hook=None) -> None:
         self.clock, self.script, self.hook = clock, script or {}, hook
         self.reads = 0
         self.seq = 0
+        self.rng = np.random.default_rng(0)
 
     def read(self) -> Frame | None:
         i = self.reads
@@ -101,7 +103,8 @@ class FakeCamera:
         if isinstance(item, Frame):
             return item
         self.seq += 1
-        return Frame(np.zeros((60, 80, 3), np.uint8), self.clock.now(), self.seq)
+        rgb = self.rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+        return Frame(rgb, self.clock.now(), self.seq)
 
     def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
         return np.asarray(xy, float) * 7.5

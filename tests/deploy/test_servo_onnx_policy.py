@@ -320,7 +320,9 @@ def test_correction_end_to_end_with_onnx(tmp_path: Path) -> None:
     def pre(rgb: np.ndarray, center: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(rgb[:S, :S])
 
-    res = run_correction(robot, cam, ens, pre, (20.0, 20.0), "pick", clock=clock)
+    # the toy camera is noise-free (a dark frame until x >= 53): identical frames are not stale
+    cfg = ServoConfig(identical_frames_stale=False)
+    res = run_correction(robot, cam, ens, pre, (20.0, 20.0), "pick", clock=clock, cfg=cfg)
     assert res.outcome == "terminated"
     assert res.updates == 3 and math.isclose(res.distance_mm, 3.0)
     assert robot.pose.x == pytest.approx(53.0)
