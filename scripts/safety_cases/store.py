@@ -37,6 +37,9 @@ from collect.schema import StoreError
 from collect.store import DemoReader, DemoWriter, check_store
 from collect.synthetic import synthetic_episode, write_synthetic
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests" / "collect"))
+from store_damage import image_chunks_hit_a_full_disk, writes_fail_under  # noqa: E402 - a test helper, shared with the tests
+
 H, W = 12, 16
 N = 4  # episodes in each case's store
 
@@ -223,72 +226,25 @@ def crashed_writer_is_taken_over(tmp: Path) -> dict:
     return _result("ok: the next writer trimmed the torn tail", lost=_lost(store) or not ok)
 
 
-def _fail_writes_under(root: Path, code: int) -> Callable[[], None]:
-    """Every file creation under ``root`` fails with ``code`` (a read-only mount to root too);
-    returns the undo."""
-    import builtins
-
-    real_os_open, real_open = os.open, builtins.open
-    prefix = str(root.resolve()) + os.sep
-
-    def under(p) -> bool:
-        try:
-            return str(Path(os.fsdecode(p)).resolve()).startswith(prefix)
-        except (TypeError, ValueError):
-            return False
-
-    def os_open(path, flags, *a, **k):
-        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and under(path):
-            raise OSError(code, os.strerror(code), str(path))
-        return real_os_open(path, flags, *a, **k)
-
-    def b_open(file, mode="r", *a, **k):
-        if isinstance(file, (str, bytes, os.PathLike)) and set(mode) & set("wax+") and under(file):
-            raise OSError(code, os.strerror(code), str(file))
-        return real_open(file, mode, *a, **k)
-
-    os.open, builtins.open = os_open, b_open
-
-    def undo() -> None:
-        os.open, builtins.open = real_os_open, real_open
-
-    return undo
-
-
 def read_only_store(tmp: Path) -> dict:
     store = _store(tmp)
-    undo = _fail_writes_under(store, errno.EROFS)
     try:
-        DemoWriter.open(store).close()
+        with writes_fail_under(store, errno.EROFS):
+            DemoWriter.open(store).close()
     except StoreError as e:
-        undo()
         return _result(f"refused at open: {_one_line(e)}", lost=_lost(store))
-    undo()
     return _result("opened a read-only store for writing", silent=True, lost=_lost(store))
 
 
 def full_disk_during_a_commit(tmp: Path) -> dict:
-    import zarr.storage._local as local
-
     store = _store(tmp)
-    real = local._put
-
-    def full(path, value, exclusive=False):
-        if "/data/rgb/" in str(path) and not str(path).endswith(".zarray"):
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return real(path, value, exclusive)
-
-    local._put = full
-    try:
-        with DemoWriter.open(store, durable=True) as w:
-            try:
-                _add(w, N)
-            except StoreError as e:
-                msg = str(e)
-            else:
-                return _result("committed on a full disk", silent=True)
-    finally:
-        local._put = real
+    with image_chunks_hit_a_full_disk(), DemoWriter.open(store, durable=True) as w:
+        try:
+            _add(w, N)
+        except StoreError as e:
+            msg = str(e)
+        else:
+            return _result("committed on a full disk", silent=True)
     clear = "\n" not in msg and str(store) in msg and "space" in msg
     return _result(f"refused: {_one_line(msg)}", lost=_lost(store), silent=not clear)
 

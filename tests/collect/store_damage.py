@@ -12,18 +12,28 @@ files a failing disk, a careless copy or a hostile user could leave behind.
 
 from __future__ import annotations
 
+import builtins
+import contextlib
+import errno
 import json
 import os
 import shutil
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zarr
 
-__all__ = ["DAMAGES", "LOCK_CONTENTS", "Damage", "chunk_files"]
+__all__ = [
+    "DAMAGES",
+    "LOCK_CONTENTS",
+    "Damage",
+    "chunk_files",
+    "image_chunks_hit_a_full_disk",
+    "writes_fail_under",
+]
 
 
 @dataclass(frozen=True)
@@ -242,3 +252,54 @@ def write_lock(store: Path, content: bytes) -> Path:
     finally:
         os.close(fd)
     return path
+
+
+@contextlib.contextmanager
+def writes_fail_under(root: Path, code: int) -> Iterator[None]:
+    """While open, every file opened for writing under ``root`` fails with ``code`` (``EROFS``:
+    a read-only mount, which refuses root too; ``ENOSPC``: a full disk), through both
+    ``os.open`` and ``builtins.open`` (zarr's local store uses the latter)."""
+    real_os_open, real_open = os.open, builtins.open
+    prefix = str(Path(root).resolve()) + os.sep
+
+    def under(p) -> bool:
+        try:
+            return str(Path(os.fsdecode(p)).resolve()).startswith(prefix)
+        except (TypeError, ValueError):
+            return False
+
+    def os_open(path, flags, *a, **k):
+        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and under(path):
+            raise OSError(code, os.strerror(code), str(path))
+        return real_os_open(path, flags, *a, **k)
+
+    def b_open(file, mode="r", *a, **k):
+        if isinstance(file, (str, bytes, os.PathLike)) and set(mode) & set("wax+") and under(file):
+            raise OSError(code, os.strerror(code), str(file))
+        return real_open(file, mode, *a, **k)
+
+    os.open, builtins.open = os_open, b_open
+    try:
+        yield
+    finally:
+        os.open, builtins.open = real_os_open, real_open
+
+
+@contextlib.contextmanager
+def image_chunks_hit_a_full_disk() -> Iterator[None]:
+    """While open, zarr's local store fails every write of an image chunk (``data/rgb``) with
+    ENOSPC, as a disk that filled up mid-episode does; the metadata still writes."""
+    import zarr.storage._local as local
+
+    real_put = local._put
+
+    def full(path, value, exclusive=False):
+        if "/data/rgb/" in str(path) and not str(path).endswith(".zarray"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return real_put(path, value, exclusive)
+
+    local._put = full
+    try:
+        yield
+    finally:
+        local._put = real_put

@@ -9,12 +9,13 @@ import os
 import stat
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
+from store_damage import image_chunks_hit_a_full_disk, writes_fail_under
 from store_sizes import SMALL_STORE_HW
+from timeboxed import within
 
 from collect.cli import main as collect_main
 from collect.cli import store_summary
@@ -36,26 +37,6 @@ def _add(w: DemoWriter, i: int) -> None:
 
 def _digests(path: Path) -> list[str]:
     return list(DemoReader(path).meta["digest"])
-
-
-def _in_thread(fn, timeout: float = 10.0):
-    """fn() in a daemon thread; fails the test (instead of hanging it) if it blocks."""
-    out: dict = {}
-
-    def target() -> None:
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - handed to the test
-            out["error"] = e
-
-    t = threading.Thread(target=target, daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive():
-        pytest.fail(f"blocked for {timeout} s (a FIFO was opened for reading)")
-    if "error" in out:
-        raise out["error"]
-    return out["value"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -165,8 +146,8 @@ def test_lock_file_that_is_not_a_regular_file_is_refused(small_store: Path, kind
         lock.mkdir()
         what = "a directory"
     with pytest.raises(LockFileError, match=what):
-        _in_thread(lambda: DemoWriter.open(small_store))
-    report = _in_thread(lambda: check_store(small_store, deep=False))
+        within(lambda: DemoWriter.open(small_store))
+    report = within(lambda: check_store(small_store, deep=False))
     assert report.ok and any("lock file" in w for w in report.warnings)
 
 
@@ -176,10 +157,10 @@ def test_lock_file_that_is_not_a_regular_file_is_refused(small_store: Path, kind
 
 def test_verify_and_info_report_a_fifo_lock_file_without_blocking(small_store: Path) -> None:
     os.mkfifo(lock_path(small_store))
-    report = _in_thread(lambda: check_store(small_store))
+    report = within(lambda: check_store(small_store))
     assert report.ok
     assert any("FIFO" in w and str(lock_path(small_store)) in w for w in report.warnings)
-    _in_thread(lambda: store_summary(small_store))
+    within(lambda: store_summary(small_store))
 
 
 def _fifo_in_place_of(path: Path) -> None:
@@ -193,10 +174,10 @@ def _fifo_in_place_of(path: Path) -> None:
 )
 def test_a_fifo_as_a_chunk_is_reported_naming_the_key(small_store: Path, key: str) -> None:
     _fifo_in_place_of(small_store / key)
-    report = _in_thread(lambda: check_store(small_store))
+    report = within(lambda: check_store(small_store))
     assert not report.ok
     assert any(key in e and "FIFO" in e for e in report.errors), report.errors
-    quick = _in_thread(lambda: check_store(small_store, deep=False))
+    quick = within(lambda: check_store(small_store, deep=False))
     assert any(key in e for e in quick.errors)
 
 
@@ -205,30 +186,30 @@ def test_a_fifo_as_a_chunk_is_reported_naming_the_key(small_store: Path, key: st
 )
 def test_a_fifo_as_zarr_metadata_is_refused_naming_the_key(small_store: Path, key: str) -> None:
     _fifo_in_place_of(small_store / key)
-    report = _in_thread(lambda: check_store(small_store))
+    report = within(lambda: check_store(small_store))
     assert not report.ok and any(key in e and "FIFO" in e for e in report.errors), report.errors
     with pytest.raises(StoreError, match="FIFO"):
-        _in_thread(lambda: DemoReader(small_store))
+        within(lambda: DemoReader(small_store))
     with pytest.raises(StoreError, match="FIFO"):
-        _in_thread(lambda: DemoWriter.open(small_store))
+        within(lambda: DemoWriter.open(small_store))
 
 
 def test_a_fifo_named_zarr_json_does_not_block(small_store: Path) -> None:
     os.mkfifo(small_store / "data" / "zarr.json")
-    report = _in_thread(lambda: check_store(small_store))
+    report = within(lambda: check_store(small_store))
     assert not report.ok and any("data/zarr.json" in e for e in report.errors), report.errors
 
 
 def test_the_cli_reports_a_fifo_chunk_and_exits_1(small_store: Path, capsys) -> None:
     _fifo_in_place_of(small_store / "data/rgb/3.0.0.0")
-    assert _in_thread(lambda: collect_main(["verify", str(small_store), "--no-progress"])) == 1
+    assert within(lambda: collect_main(["verify", str(small_store), "--no-progress"])) == 1
     assert "data/rgb/3.0.0.0" in capsys.readouterr().err
 
 
 def test_a_writer_refuses_a_store_with_a_fifo_beyond_its_committed_rows(small_store: Path) -> None:
     os.mkfifo(small_store / "data" / "t" / "9")  # where a later commit would read-modify-write
     with pytest.raises(StoreError, match=r"data/t/9.*FIFO"):
-        _in_thread(lambda: DemoWriter.open(small_store))
+        within(lambda: DemoWriter.open(small_store))
     assert len(DemoReader(small_store)) == 5
 
 
@@ -239,18 +220,8 @@ def test_a_writer_refuses_a_store_with_a_fifo_beyond_its_committed_rows(small_st
 def test_a_full_disk_is_one_line_naming_the_store_and_keeps_the_committed_episodes(
     small_store: Path, monkeypatch
 ) -> None:
-    import zarr.storage._local as local
-
     before = _digests(small_store)
-    real_put = local._put
-
-    def full(path, value, exclusive=False):
-        if "/data/rgb/" in str(path) and not str(path).endswith(".zarray"):
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return real_put(path, value, exclusive)
-
-    monkeypatch.setattr(local, "_put", full)
-    with DemoWriter.open(small_store, durable=True) as w:
+    with image_chunks_hit_a_full_disk(), DemoWriter.open(small_store, durable=True) as w:
         meta, frames = synthetic_episode(5, H, W)
         w.begin_episode(meta)
         for f in frames:
@@ -261,7 +232,6 @@ def test_a_full_disk_is_one_line_naming_the_store_and_keeps_the_committed_episod
         assert "\n" not in msg and str(small_store) in msg and "no space left" in msg.lower()
         assert e.value.__cause__ is None and e.value.__suppress_context__
         assert w.num_episodes == 5
-    monkeypatch.setattr(local, "_put", real_put)
     assert _digests(small_store) == before
     assert check_store(small_store).ok
     with DemoWriter.open(small_store, durable=False) as w:  # space freed: resume where it was
@@ -293,43 +263,14 @@ def test_a_full_disk_through_the_cli_is_one_line(tmp_path: Path, monkeypatch, ca
     assert "Traceback" not in err
 
 
-def _refuse_writes_under(monkeypatch, root: Path) -> None:
-    """What a read-only store looks like to a writer, even to root: every file creation under
-    ``root`` fails with EROFS (both os.open and builtins.open, which zarr uses)."""
-    import builtins
-
-    real_os_open, real_open = os.open, builtins.open
-    root_s = str(root.resolve()) + os.sep
-
-    def under(p) -> bool:
-        try:
-            return str(Path(os.fsdecode(p)).resolve()).startswith(root_s)
-        except (TypeError, ValueError):
-            return False
-
-    def os_open(path, flags, *a, **k):
-        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and under(path):
-            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
-        return real_os_open(path, flags, *a, **k)
-
-    def b_open(file, mode="r", *a, **k):
-        if isinstance(file, (str, bytes, os.PathLike)) and set(mode) & set("wax+") and under(file):
-            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(file))
-        return real_open(file, mode, *a, **k)
-
-    monkeypatch.setattr(os, "open", os_open)
-    monkeypatch.setattr(builtins, "open", b_open)
-
-
-def test_a_read_only_store_is_refused_at_open_before_recording(
-    small_store: Path, monkeypatch
-) -> None:
+def test_a_read_only_store_is_refused_at_open_before_recording(small_store: Path) -> None:
     before = _digests(small_store)
-    _refuse_writes_under(monkeypatch, small_store)
-    with pytest.raises(StoreError, match="read-only|not writable") as e:
+    with (
+        writes_fail_under(small_store, errno.EROFS),
+        pytest.raises(StoreError, match="read-only|not writable") as e,
+    ):
         DemoWriter.open(small_store)
     assert str(small_store) in str(e.value)
-    monkeypatch.undo()
     assert _digests(small_store) == before and not lock_path(small_store).exists()
 
 

@@ -318,9 +318,26 @@ class StepClock(FakeClock):
                 self.robot.servo_step(self.now())
 
 
+class SeqCamera:
+    """A camera whose frames change every read (so none looks stale), stamped on ``clock``,
+    with the identity as its world-to-pixel map."""
+
+    def __init__(self, clock: FakeClock) -> None:
+        self.clock, self.seq = clock, 0
+
+    def read(self):
+        from deploy.core.interfaces import Frame as CamFrame
+
+        self.seq += 1
+        rgb = np.full((8, 8, 3), self.seq % 256, np.uint8)
+        return CamFrame(rgb, self.clock.now(), self.seq)
+
+    def world_to_pixel(self, xy):
+        return xy
+
+
 @pytest.mark.parametrize("convention", CONVENTIONS)
 def test_correction_loop_drives_the_adapter(convention: str) -> None:
-    from deploy.core.interfaces import Frame as CamFrame
 
     clock = StepClock(5.0)
     fake = FakeDvrk(
@@ -331,16 +348,6 @@ def test_correction_loop_drives_the_adapter(convention: str) -> None:
     robot.connect()
     goal = np.array([52.0, 31.0])
 
-    class Cam:
-        seq = 0
-
-        def read(self):
-            Cam.seq += 1
-            return CamFrame(np.full((8, 8, 3), Cam.seq % 256, np.uint8), clock.now(), Cam.seq)
-
-        def world_to_pixel(self, xy):
-            return xy
-
     class Pol:
         def query(self, crop, subtask):
             d = goal - robot.commanded_pose().xy()
@@ -350,7 +357,7 @@ def test_correction_loop_drives_the_adapter(convention: str) -> None:
 
     res = run_correction(
         robot,
-        Cam(),
+        SeqCamera(clock),
         Pol(),
         lambda rgb, c: rgb,
         (0, 0),

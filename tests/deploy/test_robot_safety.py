@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from refusals import refused_at_once, refused_naming
+from test_dvrk import SeqCamera, StepClock
 
 import deploy.robot.fake_dvrk as kdl
 from deploy.core.clock import FakeClock
@@ -128,10 +129,7 @@ BAD_FIELDS = [
 def test_dvrk_config_file_refuses_bad_values(tmp_path: Path, field: str, value: str) -> None:
     p = tmp_path / "psm.toml"
     p.write_text(f"{field} = {value}\n")
-    with pytest.raises(ValueError) as e:
-        load_dvrk_config(p)
-    msg = str(e.value)
-    assert str(p) in msg and field in msg and "\n" not in msg, msg
+    refused_naming(load_dvrk_config, p, field)
 
 
 def test_dvrk_config_in_code_refuses_bad_values() -> None:
@@ -166,31 +164,6 @@ def test_dvrk_config_accepts_the_documented_example(tmp_path: Path) -> None:
 # --- boundary 10: the dVRK config is a regular file, read at once ------------------------------
 
 
-def _refused_at_once(fn, path: Path, timeout: float = 3.0) -> str:
-    """Run ``fn(path)`` in a thread; it must raise within ``timeout`` s. Returns the message."""
-    out: dict = {}
-
-    def run() -> None:
-        try:
-            fn(path)
-            out["result"] = "accepted"
-        except Exception as e:  # noqa: BLE001 - the message is what is checked
-            out["error"] = e
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive() and path.is_fifo():  # unblock a reader stuck on the FIFO, then fail
-        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-        os.close(fd)
-        t.join(1.0)
-        pytest.fail(f"{fn.__name__}({path}) blocked on a FIFO")
-    if t.is_alive():
-        pytest.fail(f"still reading {path} after {timeout} s")
-    assert "error" in out, f"{fn.__name__}({path}) was accepted: {out}"
-    return str(out["error"])
-
-
 @pytest.mark.parametrize("kind", ["fifo", "dir", "devzero"])
 def test_dvrk_config_refuses_fifo_dir_and_devices(tmp_path: Path, kind: str) -> None:
     from deploy.rig.hardware import HardwareConfig, build_hardware
@@ -203,11 +176,10 @@ def test_dvrk_config_refuses_fifo_dir_and_devices(tmp_path: Path, kind: str) -> 
         path.mkdir()
     else:
         path = Path("/dev/zero")
-    msg = _refused_at_once(load_dvrk_config, path)
+    msg = str(refused_at_once(load_dvrk_config, path))
     assert str(path) in msg and "\n" not in msg
-    msg = _refused_at_once(
-        lambda p: build_hardware(HardwareConfig(dvrk_config=p, camera="fake")), path
-    )
+    hardware = lambda p: build_hardware(HardwareConfig(dvrk_config=p, camera="fake"))  # noqa: E731
+    msg = str(refused_at_once(hardware, path))
     assert str(path) in msg
 
 
@@ -424,18 +396,8 @@ def test_readbacks_along_long_moves_are_not_faults() -> None:
 
 
 def test_a_bad_readback_during_a_correction_holds_at_the_last_good_frame() -> None:
-    from deploy.core.interfaces import Frame as CamFrame
     from deploy.policy.onnx_policy import vote
     from deploy.policy.servo import ServoConfig, run_correction
-
-    class StepClock(FakeClock):
-        robot: DvrkRobot | None = None
-
-        def sleep_until(self, t: float) -> None:
-            while self.now() < t - 1e-12:
-                self.advance(min(1 / CFG.servo_hz, t - self.now()))
-                if self.robot is not None:
-                    self.robot.servo_step(self.now())
 
     clock = StepClock(5.0)
     fake = FakeDvrk(
@@ -444,16 +406,6 @@ def test_a_bad_readback_during_a_correction_holds_at_the_last_good_frame() -> No
     robot = DvrkRobot(CFG, modules=fake, threaded=False, time_fn=clock.now)
     clock.robot = robot
     robot.connect()
-
-    class Cam:
-        seq = 0
-
-        def read(self):
-            Cam.seq += 1
-            return CamFrame(np.full((8, 8, 3), Cam.seq % 256, np.uint8), clock.now(), Cam.seq)
-
-        def world_to_pixel(self, xy):
-            return xy
 
     class Pol:
         queries = 0
@@ -466,7 +418,7 @@ def test_a_bad_readback_during_a_correction_holds_at_the_last_good_frame() -> No
 
     try:
         res = run_correction(
-            robot, Cam(), Pol(), lambda rgb, c: rgb, (0, 0), "pick", clock=clock,
+            robot, SeqCamera(clock), Pol(), lambda rgb, c: rgb, (0, 0), "pick", clock=clock,
             cfg=ServoConfig(step_mm=0.5),
         )  # fmt: skip
         assert res.outcome == "fault"

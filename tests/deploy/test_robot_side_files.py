@@ -5,11 +5,11 @@ is refused at once (docs/DEPLOY.md, sections 4 and 7)."""
 from __future__ import annotations
 
 import os
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
+from refusals import refused_at_once, refused_naming
 
 from deploy.vision.camera import CameraConfig, load_camera_config
 from deploy.vision.registration import (
@@ -94,10 +94,7 @@ BAD_REGISTRATIONS = [
 def test_load_registration_refuses_bad_fields(tmp_path: Path, field: str, value) -> None:
     p = tmp_path / "registration.toml"
     p.write_text(with_line(registration_toml(good_registration()), field, value))
-    with pytest.raises(RegistrationError) as e:
-        load_registration(p)
-    msg = str(e.value)
-    assert str(p) in msg and field in msg and "\n" not in msg, msg
+    refused_naming(load_registration, p, field, RegistrationError)
 
 
 def test_load_registration_refuses_other_tables_and_shapes(tmp_path: Path) -> None:
@@ -113,30 +110,6 @@ def test_load_registration_refuses_other_tables_and_shapes(tmp_path: Path) -> No
         load_registration(p)
 
 
-def _refused_at_once(fn, path: Path, timeout: float = 3.0) -> BaseException:
-    """Run ``fn(path)`` in a thread; it must raise within ``timeout`` s."""
-    out: dict = {}
-
-    def run() -> None:
-        try:
-            fn(path)
-            out["result"] = "accepted"
-        except Exception as e:  # noqa: BLE001 - the exception is what is checked
-            out["error"] = e
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive() and path.is_fifo():  # unblock a reader stuck on the FIFO, then fail
-        os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
-        t.join(1.0)
-        pytest.fail(f"reading {path} blocked on a FIFO")
-    if t.is_alive():
-        pytest.fail(f"still reading {path} after {timeout} s")
-    assert "error" in out, f"{path} was accepted: {out}"
-    return out["error"]
-
-
 def _special(tmp_path: Path, kind: str, name: str) -> Path:
     if kind == "devzero":
         return Path("/dev/zero")
@@ -150,10 +123,10 @@ def test_registration_and_camera_config_refuse_fifo_dir_and_devices(
     tmp_path: Path, kind: str
 ) -> None:
     path = _special(tmp_path, kind, "registration.toml")
-    e = _refused_at_once(load_registration, path)
+    e = refused_at_once(load_registration, path)
     assert isinstance(e, RegistrationError) and str(path) in str(e) and "\n" not in str(e)
     path = _special(tmp_path, kind, "camera.json")
-    e = _refused_at_once(load_camera_config, path)
+    e = refused_at_once(load_camera_config, path)
     assert str(path) in str(e) and "\n" not in str(e)
 
 
@@ -180,10 +153,7 @@ BAD_CAMERA = [
 def test_camera_config_refuses_bad_fields(tmp_path: Path, field: str, value: str) -> None:
     p = tmp_path / "camera.toml"
     p.write_text(f"{field} = {value}\n")
-    with pytest.raises(ValueError) as e:
-        load_camera_config(p)
-    msg = str(e.value)
-    assert str(p) in msg and field in msg and "\n" not in msg, msg
+    refused_naming(load_camera_config, p, field)
 
 
 def test_camera_config_json_errors_name_the_file(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from test_reapproach import RenderedCamera
 from test_servo import START, GoalPolicy, PointRobot, const_policy, identity_pre
+from timeboxed import within
 
 from deploy.core.clock import FakeClock
 from deploy.core.interfaces import Frame, Pose
@@ -311,14 +312,10 @@ class BlockingPolicy(GoalPolicy):
 
 
 def in_thread(fn, limit_s: float = 5.0):
-    """``fn()`` on a thread of its own; fails (instead of hanging the suite) past ``limit_s``."""
-    box: dict = {}
-    th = threading.Thread(target=lambda: box.setdefault("res", fn()), daemon=True)
+    """``fn()`` on a thread of its own, and the wall time it took; fails past ``limit_s``."""
     t0 = time.monotonic()
-    th.start()
-    th.join(limit_s)
-    assert not th.is_alive(), f"the correction did not return within {limit_s} s"
-    return box["res"], time.monotonic() - t0
+    res = within(fn, limit_s, what="the correction")
+    return res, time.monotonic() - t0
 
 
 @pytest.mark.parametrize("what", ["read", "query"])

@@ -4,10 +4,10 @@ the rule agrees with deploy's (sim2d may not import deploy)."""
 from __future__ import annotations
 
 import os
-import threading
 from pathlib import Path
 
 import pytest
+from timeboxed import within
 
 from deploy.core.files import MAX_CONFIG_BYTES
 from sim2d import load_camera_profile
@@ -16,25 +16,6 @@ from sim2d.files import MAX_PROFILE_BYTES, read_profile_text
 from sim2d.profile import ProfileError, load_profile
 
 LOADERS = [load_profile, load_camera_profile, load_distribution]
-
-
-def _soon(fn, timeout: float = 10.0):
-    out: dict = {}
-
-    def target() -> None:
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - handed to the test
-            out["error"] = e
-
-    t = threading.Thread(target=target, daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive():
-        pytest.fail("blocked reading a FIFO")
-    if "error" in out:
-        raise out["error"]
-    return out["value"]
 
 
 def test_the_cap_agrees_with_deploys() -> None:
@@ -46,14 +27,14 @@ def test_a_fifo_profile_is_refused_without_blocking(tmp_path: Path, load) -> Non
     fifo = tmp_path / "p.toml"
     os.mkfifo(fifo)
     with pytest.raises(ProfileError, match="is a FIFO, not a regular file") as e:
-        _soon(lambda: load(fifo))
+        within(lambda: load(fifo))
     assert str(fifo) in str(e.value)
 
 
 @pytest.mark.parametrize("load", LOADERS, ids=lambda f: f.__name__)
 def test_a_device_or_folder_or_huge_file_is_refused(tmp_path: Path, load) -> None:
     with pytest.raises(ProfileError, match="is a character device, not a regular file"):
-        _soon(lambda: load("/dev/zero"))
+        within(lambda: load("/dev/zero"))
     folder = tmp_path / "d.toml"
     folder.mkdir()
     with pytest.raises(ProfileError, match="is a directory, not a regular file"):
