@@ -107,13 +107,18 @@ def write_synthetic(
     """
     with DemoWriter.open(path, attrs=store_attrs(width, height), durable=durable) as w:
         while w.num_episodes < episodes:
-            meta, frames = synthetic_episode(w.num_episodes, height, width)
-            w.begin_episode(meta)
-            for f in frames:
-                w.add_frame(**f)
-            i = w.commit_episode()
+            i = commit_synthetic_episode(w, w.num_episodes, height, width)
             print(f"committed {i}", flush=True)
         return w.num_episodes
+
+
+def commit_synthetic_episode(w: DemoWriter, seed: int, height: int, width: int) -> int:
+    """Records and commits synthetic episode ``seed`` through an open writer; its index."""
+    meta, frames = synthetic_episode(seed, height, width)
+    w.begin_episode(meta)
+    for f in frames:
+        w.add_frame(**f)
+    return w.commit_episode()
 
 
 def main(argv: list[str] | None = None) -> int:

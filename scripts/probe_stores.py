@@ -40,7 +40,11 @@ sys.path.insert(0, str(REPO / "tests" / "collect"))  # the damages are a test he
 from store_damage import DAMAGES  # noqa: E402
 
 from collect.store import DemoReader, DemoWriter  # noqa: E402
-from collect.synthetic import store_attrs, synthetic_episode, write_synthetic  # noqa: E402
+from collect.synthetic import (  # noqa: E402
+    commit_synthetic_episode,
+    store_attrs,
+    write_synthetic,
+)
 
 VERIFY = [sys.executable, "-m", "collect.cli", "verify"]
 READ_ALL = """
@@ -106,11 +110,7 @@ def digest_cost(work: Path, episodes: int = 4, height: int = 544, width: int = 8
     path = work / "full"
     with DemoWriter.open(path, attrs=store_attrs(width, height), durable=False) as w:
         for i in range(episodes):
-            meta, frames = synthetic_episode(i, height, width)
-            w.begin_episode(meta)
-            for f in frames:
-                w.add_frame(**f)
-            w.commit_episode()
+            commit_synthetic_episode(w, i, height, width)
     frames = int(DemoReader(path).num_frames)
     best = {}
     for verify in (False, True, False, True, False, True):

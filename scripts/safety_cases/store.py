@@ -35,7 +35,7 @@ from collect.cli import store_summary
 from collect.lock import lock_path
 from collect.schema import StoreError
 from collect.store import DemoReader, DemoWriter, check_store
-from collect.synthetic import synthetic_episode, write_synthetic
+from collect.synthetic import commit_synthetic_episode, synthetic_episode, write_synthetic
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests" / "collect"))
 from store_damage import image_chunks_hit_a_full_disk, writes_fail_under  # noqa: E402 - a test helper, shared with the tests
@@ -75,11 +75,7 @@ def _store(tmp: Path, name: str = "demos") -> Path:
 
 
 def _add(w: DemoWriter, i: int) -> None:
-    meta, frames = synthetic_episode(i, H, W)
-    w.begin_episode(meta)
-    for f in frames:
-        w.add_frame(**f)
-    w.commit_episode()
+    commit_synthetic_episode(w, i, H, W)
 
 
 def _lost(path: Path, n: int = N) -> bool:

@@ -12,16 +12,12 @@ import pytest
 from store_sizes import SMALL_STORE_HW
 
 from collect.store import DemoWriter
-from collect.synthetic import store_attrs, synthetic_episode
+from collect.synthetic import commit_synthetic_episode, store_attrs
 
 
 def _add_episodes(w: DemoWriter, n: int, height: int, width: int) -> None:
     for i in range(n):
-        meta, frames = synthetic_episode(i, height, width)
-        w.begin_episode(meta)
-        for f in frames:
-            w.add_frame(**f)
-        w.commit_episode()
+        commit_synthetic_episode(w, i, height, width)
 
 
 @pytest.fixture

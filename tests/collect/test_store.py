@@ -20,7 +20,7 @@ from store_sizes import SMALL_STORE_HW
 from collect.lock import lock_path
 from collect.schema import StoreError, StoreLockedError
 from collect.store import DemoReader, DemoWriter, check_store
-from collect.synthetic import store_attrs, synthetic_episode
+from collect.synthetic import commit_synthetic_episode, store_attrs, synthetic_episode
 
 H, W = SMALL_STORE_HW
 
@@ -28,11 +28,7 @@ H, W = SMALL_STORE_HW
 def write_episodes(path: Path, indices: range, **open_kw) -> None:
     with DemoWriter.open(path, attrs=store_attrs(W, H), durable=False, **open_kw) as w:
         for i in indices:
-            meta, frames = synthetic_episode(i, H, W)
-            w.begin_episode(meta)
-            for f in frames:
-                w.add_frame(**f)
-            assert w.commit_episode() == i
+            assert commit_synthetic_episode(w, i, H, W) == i
 
 
 def assert_episode_is(ep, i: int) -> None:

@@ -22,17 +22,13 @@ from collect.cli import store_summary
 from collect.lock import lock_path, read_holder
 from collect.schema import LockFileError, StoreError, StoreLockedError
 from collect.store import DemoReader, DemoWriter, check_store
-from collect.synthetic import synthetic_episode
+from collect.synthetic import commit_synthetic_episode, synthetic_episode
 
 H, W = SMALL_STORE_HW
 
 
 def _add(w: DemoWriter, i: int) -> None:
-    meta, frames = synthetic_episode(i, H, W)
-    w.begin_episode(meta)
-    for f in frames:
-        w.add_frame(**f)
-    w.commit_episode()
+    commit_synthetic_episode(w, i, H, W)
 
 
 def _digests(path: Path) -> list[str]:
