@@ -67,6 +67,15 @@ def format_summary(s: dict) -> str:
             )
     if "update_hz_max" in s:
         rows.append(("update_hz_max", f"{s['update_hz_max']:.1f} Hz"))
+    lat = s.get("capture_to_command")
+    if lat:
+        rows.append(
+            (
+                "capture to command",
+                f"p50 {lat['p50_ms']:.1f} ms, worst p99 {lat['worst_p99_ms']:.1f} ms "
+                f"({lat['commands']} commands, loop clock)",
+            )
+        )
     model = s.get("provenance", {}).get("model")
     if model:
         rows.append(

@@ -105,6 +105,7 @@ class CycleTimer:
         self._timer = timer
         self._samples: dict[str, list[float]] = {name: [] for name in sections}
         self._cycles: list[float] = []
+        self._latency: list[float] = []  # capture-to-command, on the pacing clock
         self.overruns = 0  # deadlines missed on the pacing clock
         self.wall_overruns = 0  # cycles whose wall time exceeded period_s
 
@@ -134,6 +135,18 @@ class CycleTimer:
         if self.period_s is not None and duration_s > self.period_s:
             self.wall_overruns += 1
 
+    def add_latency(self, seconds: float) -> None:
+        """Record one command's capture-to-command latency: the pacing clock's time when the
+        command was sent less the capture time its frame carries (same clock). Non-finite or
+        negative values (a frame stamped after it was used) are not latencies and are dropped."""
+        v = float(seconds)
+        if math.isfinite(v) and v >= 0.0:
+            self._latency.append(v)
+
+    def latency_samples(self) -> list[float]:
+        """The raw capture-to-command latencies (s)."""
+        return list(self._latency)
+
     def count_overrun(self, n: int = 1) -> None:
         self.overruns += int(n)
 
@@ -153,12 +166,15 @@ class CycleTimer:
         for name, values in other._samples.items():
             self._samples.setdefault(name, []).extend(values)
         self._cycles.extend(other._cycles)
+        self._latency.extend(other._latency)
         self.overruns += other.overruns
         self.wall_overruns += other.wall_overruns
 
     def summary(self) -> dict[str, Any]:
-        """A JSON-ready dict: per section and per cycle n/mean/p50/p99/max (ms), overrun counts,
-        and ``update_hz_max`` = 1 / median cycle wall time (0 when no cycle was recorded)."""
+        """A JSON-ready dict: per section and per cycle n/mean/p50/p99/max (ms) of wall time,
+        ``capture_to_command`` (the same statistics of ``add_latency``, on the pacing clock),
+        overrun counts, and ``update_hz_max`` = 1 / median cycle wall time (0 when no cycle was
+        recorded)."""
         cycle = _stats_ms(self._cycles)
         p50 = cycle["p50_ms"]
         return {
@@ -168,6 +184,7 @@ class CycleTimer:
             "wall_overruns": self.wall_overruns,
             "sections": {name: _stats_ms(v) for name, v in self._samples.items()},
             "cycle": cycle,
+            "capture_to_command": _stats_ms(self._latency),
             "update_hz_max": (1e3 / p50) if p50 > 0 else 0.0,
         }
 

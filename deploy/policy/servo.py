@@ -757,7 +757,7 @@ class _Correction:
         if self.abort.is_set():  # never command after an abort request
             return "aborted"
         with self.timer.section("command"):
-            self._command(out, now, frame.seq)
+            self._command(out, now, frame.seq, frame.t)
         if self._settled(now):
             log.info(
                 "correction %s settled: within %.1f mm for %.1f s without a termination vote",
@@ -901,7 +901,7 @@ class _Correction:
             raise self._fault("non_finite", f"the target {pose} is not finite; not sent")
         return self.robot.move_to(pose, speed=speed)
 
-    def _command(self, out: EnsembleOutput, now: float, seq: int) -> None:
+    def _command(self, out: EnsembleOutput, now: float, seq: int, captured_t: float) -> None:
         cfg = self.cfg
         base = self._commanded_pose()
         self._travel(base)
@@ -920,6 +920,7 @@ class _Correction:
                 "correction target pulled back inside %.1f mm of the approach point", cfg.radius_mm
             )
         applied = self._move(target, base.roll, self.speed)
+        self.timer.add_latency(self.clock.now() - float(captured_t))  # both on the loop clock
         self.updates += 1
         if self._may_settle:  # where the tool was sent from
             self._moves.append((now, float(base.x), float(base.y)))

@@ -326,6 +326,22 @@ def correction_stats(trials: list[TrialResult]) -> dict:
     if cycles:
         # 1 / wall time of one capture-preprocess-infer-command cycle (median over corrections).
         out["update_hz_max"] = 1e3 / float(np.median(cycles))
+    lat = [
+        s.correction
+        for t in trials
+        for tr in t.transfers
+        for s in tr.subtasks
+        if s.correction and s.correction.get("latency_n")
+    ]
+    if lat:
+        # capture-to-command on the loop clock: the median correction's p50, the worst p99 and max
+        out["capture_to_command"] = {
+            "corrections": len(lat),
+            "commands": int(sum(c["latency_n"] for c in lat)),
+            "p50_ms": float(np.median([c["latency_p50_ms"] for c in lat])),
+            "worst_p99_ms": float(max(c["latency_p99_ms"] for c in lat)),
+            "max_ms": float(max(c["latency_max_ms"] for c in lat)),
+        }
     for kind in ("pick", "place"):
         cs = [
             s.correction
