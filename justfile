@@ -11,8 +11,9 @@ bin := ".venv/bin"
 store := "data/demos_A"
 run := "runs/ivs_A_k4"
 model := "data/ivs_A_k4.onnx"
-# The robot side's tests (no torch on the robot PC): `just robot-check` runs them with numpy 1.26.
-robot_tests := "tests/deploy/test_dvrk.py tests/deploy/test_dvrk_first_contact.py tests/deploy/test_robot_safety.py tests/deploy/test_robot_side_files.py tests/deploy/test_camera.py tests/deploy/test_rgbd.py tests/deploy/test_stamps.py tests/deploy/test_no_torch.py tests/deploy/test_files.py tests/deploy/test_registration.py tests/deploy/test_sim_dvrk.py tests/collect/test_dvrk_backend.py"
+# The robot side's tests (no torch on the robot PC), the demo store among them (the recorder writes
+# it there): `just robot-check` runs them with numpy 1.26.
+robot_tests := "tests/deploy/test_dvrk.py tests/deploy/test_dvrk_first_contact.py tests/deploy/test_robot_safety.py tests/deploy/test_robot_side_files.py tests/deploy/test_camera.py tests/deploy/test_rgbd.py tests/deploy/test_stamps.py tests/deploy/test_no_torch.py tests/deploy/test_files.py tests/deploy/test_registration.py tests/deploy/test_sim_dvrk.py tests/collect/test_dvrk_backend.py tests/collect/test_store.py tests/collect/test_store_corruption.py"
 
 # Create the virtual environment and install everything (CPU torch from the local wheel).
 install:

@@ -1189,7 +1189,7 @@ class DemoWriter:
             arr = self._meta_arrays[key]
             arr.resize((n + 1, *arr.shape[1:]))
             yield f"resize meta/{key}"
-            arr[n] = row[key]
+            arr[n : n + 1] = _one_row(arr, row[key])
             touched.append((arr, n, n + 1))
             yield f"write meta/{key}"
         if self.durable:
@@ -1234,6 +1234,17 @@ class DemoWriter:
             dirs.add(folder)
         for folder in dirs:
             _fsync_path(folder)
+
+
+def _one_row(arr: zarr.Array, value: Any) -> np.ndarray:
+    """``value`` as a one-row block of ``arr``. Rows are written as slices, never as scalars: with
+    numpy 1.x, zarr (3.1.5 at least) encodes a scalar string assigned to a string array as a
+    nested array, which its vlen-utf8 codec then refuses."""
+    if arr.dtype.kind in "OT":
+        block = np.empty(1, dtype=object)
+        block[0] = value
+        return block
+    return np.asarray(value, dtype=arr.dtype).reshape(1, *arr.shape[1:])
 
 
 def _cast(key: str, arr: np.ndarray, dtype: np.dtype) -> np.ndarray:

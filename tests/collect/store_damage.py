@@ -125,15 +125,22 @@ def _episode(store: Path, rng: np.random.Generator) -> int:
     return int(rng.integers(n))
 
 
-def _set_meta(store: Path, key: str, i: int, value: object) -> None:
+def set_meta(store: Path, key: str, i: int, value: object) -> None:
+    """``meta/<key>[i] = value`` through plain zarr, as a one-row slice (a scalar string assigned
+    to a string array does not encode with numpy 1.x)."""
     arr = zarr.open_array(str(store / "meta" / key), mode="r+", zarr_format=2)
-    arr[i] = value
+    if arr.dtype.kind in "OT":
+        block = np.empty(1, dtype=object)
+        block[0] = value
+    else:
+        block = np.asarray(value, dtype=arr.dtype).reshape(1, *arr.shape[1:])
+    arr[i : i + 1] = block
 
 
 def _peg(value: int) -> Callable[[Path, np.random.Generator], Damage]:
     def damage(store: Path, rng: np.random.Generator) -> Damage:
         i = _episode(store, rng)
-        _set_meta(store, "peg", i, value)
+        set_meta(store, "peg", i, value)
         return Damage(f"peg-{value}", f"meta/peg[{i}] = {value}", f"episode {i}: bad meta row")
 
     return damage
@@ -142,14 +149,14 @@ def _peg(value: int) -> Callable[[Path, np.random.Generator], Damage]:
 def swapped_subtask(store: Path, rng: np.random.Generator) -> Damage:
     """pick <-> place on one episode: in range, so only the row digest can tell."""
     i = _episode(store, rng)
-    arr = zarr.open_array(str(store / "meta" / "subtask"), mode="r+", zarr_format=2)
-    arr[i] = {"pick": "place", "place": "pick"}[str(arr[i])]
+    was = str(zarr.open_array(str(store / "meta" / "subtask"), mode="r")[i])
+    set_meta(store, "subtask", i, {"pick": "place", "place": "pick"}[was])
     return Damage("swapped-subtask", f"meta/subtask[{i}] swapped", f"episode {i}: meta row")
 
 
 def nan_peg_px(store: Path, rng: np.random.Generator) -> Damage:
     i = _episode(store, rng)
-    _set_meta(store, "peg_px", i, [float("nan"), 10.0])
+    set_meta(store, "peg_px", i, [float("nan"), 10.0])
     return Damage("nan-peg-px", f"meta/peg_px[{i}] = (nan, 10)", f"episode {i}: bad meta row")
 
 

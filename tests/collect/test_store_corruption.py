@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from store_damage import DAMAGES, LOCK_CONTENTS, write_lock
+from store_damage import DAMAGES, LOCK_CONTENTS, set_meta, write_lock
 from store_sizes import SMALL_STORE_HW
 
 from collect.cli import main as collect_main
@@ -218,10 +218,6 @@ def test_string_array_without_vlen_utf8_is_refused(store: Path) -> None:
 # Meta rows: range-checked always, digested in v2
 
 
-def _set(store: Path, key: str, i: int, value) -> None:
-    zarr.open_array(str(store / "meta" / key), mode="r+", zarr_format=2)[i] = value
-
-
 @pytest.mark.parametrize(
     ("key", "value", "reason"),
     [
@@ -232,7 +228,7 @@ def _set(store: Path, key: str, i: int, value) -> None:
     ],
 )
 def test_meta_row_out_of_range(store: Path, key, value, reason) -> None:
-    _set(store, key, 1, value)
+    set_meta(store, key, 1, value)
     quick = check_store(store, deep=False)
     assert any(e.startswith("episode 1: bad meta row: ") and reason in e for e in quick.errors)
     assert any(reason in p for p in store_summary(store)["problems"])  # info shows it too
@@ -244,7 +240,9 @@ def test_meta_row_out_of_range(store: Path, key, value, reason) -> None:
 
 
 def test_swapped_subtask_fails_the_row_digest(store: Path) -> None:
-    _set(store, "subtask", 2, "place" if synthetic_episode(2)[0]["subtask"] == "pick" else "pick")
+    set_meta(
+        store, "subtask", 2, "place" if synthetic_episode(2)[0]["subtask"] == "pick" else "pick"
+    )
     expected = "episode 2: meta row does not match its row_digest (altered or corrupt)"
     assert check_store(store, deep=False).errors == [expected]
     with pytest.raises(EpisodeError, match="row_digest"):
@@ -301,7 +299,7 @@ def test_v1_store_is_appended_to_as_v1_and_still_range_checked(tmp_path: Path) -
     r = DemoReader(path)
     assert r.version == 1 and len(r) == 4 and "row_digest" not in r.meta
     assert check_store(path).ok
-    _set(path, "peg", 0, 99)
+    set_meta(path, "peg", 0, 99)
     assert check_store(path, deep=False).errors[0].startswith("episode 0: bad meta row")
     assert DemoReader(path).fingerprint() != before
 
