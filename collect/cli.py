@@ -22,7 +22,15 @@ from typing import TYPE_CHECKING, Any
 
 from collect.lock import read_holder
 from collect.schema import SUBTASKS
-from collect.store import DemoReader, check_store, store_size_bytes
+
+try:
+    from collect.store import DemoReader, check_store, store_size_bytes
+except ModuleNotFoundError as e:  # the store's libraries are missing: say so in one line at main()
+    if e.name not in ("zarr", "numcodecs"):
+        raise
+    _MISSING_STORE_LIBRARY: str | None = e.name
+else:
+    _MISSING_STORE_LIBRARY = None
 from deploy.core import conventions as cc
 from deploy.vision.camera import CAMERA_SPEC_HELP
 
@@ -413,6 +421,15 @@ _RECORDING_PARSERS: list[Callable[[Any], None]] = [_add_sim, _add_teleop, _add_f
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ivs-collect`` console script."""
+    if _MISSING_STORE_LIBRARY is not None:
+        print(
+            f"{PROG}: error: the demo store needs {_MISSING_STORE_LIBRARY} "
+            "(pip install -e '.[collect]'), and zarr 3 needs Python >= 3.11 "
+            f"(this is {sys.version_info[0]}.{sys.version_info[1]}); on ROS 2 Humble record on "
+            "a Jazzy PC (docs/ROBOT_PC.md)",
+            file=sys.stderr,
+        )
+        return 1
     return cc.run(PROG, build_parser, argv)
 
 

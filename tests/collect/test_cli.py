@@ -45,3 +45,18 @@ def test_verify_ok_and_damaged(store: Path, capsys) -> None:
 def test_verify_missing_store(tmp_path: Path, capsys) -> None:
     assert main(["verify", str(tmp_path / "nope")]) == 1
     assert "no such demo store" in capsys.readouterr().err
+
+
+def test_without_zarr_the_recorder_says_why_in_one_line() -> None:
+    """ROS 2 Humble's Python is 3.10, where zarr 3 does not install: ivs-collect must say so."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['zarr'] = None\n"  # an import of zarr now fails as if absent
+        "from collect.cli import main; sys.exit(main(['info', 'x']))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "needs zarr" in lines[0] and "Python >= 3.11" in lines[0], r.stderr

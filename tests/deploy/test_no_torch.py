@@ -1,4 +1,5 @@
-"""deploy must import on the robot PC, which has no torch (and no train package, and no onnx)."""
+"""deploy must import on the robot PC, which has no torch (and no train package, and no onnx), and
+no zarr: zarr 3 needs Python >= 3.11, and ROS 2 Humble's Python is 3.10 (the demo store is collect's)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-BLOCKED = ("torch", "train", "onnx")  # onnx (the builder) is a train dependency; onnxruntime is not
+# onnx (the builder) is a train dependency, onnxruntime is not; zarr and numcodecs are collect's
+BLOCKED = ("torch", "train", "onnx", "zarr", "numcodecs", "collect")
 
 
 def deploy_sources() -> list[Path]:
