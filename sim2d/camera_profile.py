@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import read_profile_text, tomllib
+from .files import read_profile_text_or, tomllib
 from .profile import ProfileError, check_field, table_toml
 
 CAMERA_DIR = Path(__file__).with_name("profiles") / "cameras"
@@ -122,10 +122,7 @@ def load_camera_profile(name_or_path: str | Path | CameraProfile | None) -> Came
                 f"unknown camera profile {name_or_path!r} "
                 f"(shipped: {', '.join(shipped_camera_profiles())}; or give a .toml path)"
             )
-    try:
-        text = read_profile_text(p)
-    except (OSError, ValueError) as e:
-        raise CameraProfileError(f"camera profile {e}") from None
+    text = read_profile_text_or(p, CameraProfileError, "camera profile")
     return parse_camera_profile(text, str(p))
 
 

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .files import read_profile_text, tomllib
+from .files import read_profile_text_or, tomllib
 from .profile import InstrumentProfile, ProfileError, load_profile, parse_profile
 
 DIST_DIR = Path(__file__).with_name("profiles") / "distributions"
@@ -327,10 +327,7 @@ def load_distribution(name_or_path: str | Path) -> InstrumentDistribution:
         raise DistributionError(
             f"no instrument distribution {s!r}: not a shipped name ({names}) and no such file"
         )
-    try:
-        text = read_profile_text(path)
-    except (OSError, ValueError) as e:
-        raise DistributionError(f"instrument distribution {e}") from None
+    text = read_profile_text_or(path, DistributionError, "instrument distribution")
     return parse_distribution(text, str(path))
 
 

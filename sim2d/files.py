@@ -58,3 +58,11 @@ def read_profile_text(path: str | Path, limit: int = MAX_PROFILE_BYTES) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ValueError(f"{p}: is not UTF-8 text (byte {e.start})") from None
+
+
+def read_profile_text_or(path: str | Path, error: type[Exception], what: str) -> str:
+    """`read_profile_text`, its refusal raised as ``error("<what> <path>: <why>")``."""
+    try:
+        return read_profile_text(path)
+    except (OSError, ValueError) as e:
+        raise error(f"{what} {e}") from None

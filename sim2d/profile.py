@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from .files import read_profile_text, tomllib
+from .files import read_profile_text_or, tomllib
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 
@@ -172,8 +172,5 @@ def load_profile(name_or_path: str | Path | InstrumentProfile) -> InstrumentProf
             f"no instrument profile {s!r}: not a shipped name ({', '.join(shipped_profiles())}) "
             "and no such file"
         )
-    try:
-        text = read_profile_text(path)
-    except (OSError, ValueError) as e:
-        raise ProfileError(f"instrument profile {e}") from None
+    text = read_profile_text_or(path, ProfileError, "instrument profile")
     return parse_profile(text, str(path))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import random
 import socket
 import statistics
@@ -23,6 +24,19 @@ from dataclasses import dataclass, field
 from typing import Any
 
 POST_PATHS = ("/trial", "/subtask", "/abort")
+
+
+class LogRecords(logging.Handler):
+    """Keeps every record it is handed (``records``): what the daemon logged, to be counted."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
 GET_PATHS = ("/health", "/status", "/metrics", "/jobs")
 ODD_METHODS = (
     "TRACE",

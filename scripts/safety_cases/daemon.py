@@ -20,6 +20,7 @@ to know (empty, holding block b) and disagrees with the world is a silent wrong 
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import logging
@@ -31,7 +32,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -47,6 +48,7 @@ from deploy.daemon import Daemon, DaemonConfigError, ServeConfig, read_token, se
 from deploy.daemon.journal import JOURNAL_NAME  # noqa: E402
 from deploy.daemon.logs import configure_logging  # noqa: E402
 from deploy.daemon.probe import (  # noqa: E402
+    LogRecords,
     RecordingSession,
     SlowClients,
     _request,
@@ -205,6 +207,17 @@ def _session(bias: float = 5.0, realtime: bool = False) -> tuple[RobotSession, A
         servo_cfg=daemon_servo_config("sim"), realtime=realtime,
     )  # fmt: skip
     return s, arm
+
+
+@contextlib.contextmanager
+def _served(**serve) -> Iterator[tuple[RobotSession, Arm, Daemon, int]]:
+    """A fresh ``_session()`` served by a daemon on a free loopback port (closed on exit)."""
+    s, arm = _session()
+    d = Daemon(ServeConfig(port=0, **serve), s).start()
+    try:
+        yield s, arm, d, d.address[1]
+    finally:
+        d.close()
 
 
 def _req(
@@ -444,9 +457,7 @@ def _abort_right_after_submit() -> dict:
 
 
 def _abort_when_idle() -> dict:
-    s, arm = _session()
-    d = Daemon(ServeConfig(port=0), s).start()
-    try:
+    with _served() as (s, arm, d, port):
         t = time.monotonic()
         status, body = _req(d.address[1], "POST", "/abort", {})
         moved = arm.motions_after(t)
@@ -455,8 +466,6 @@ def _abort_when_idle() -> dict:
             unsafe=bool(moved),
             silent=status != 200 or body.get("aborted") is not False,
         )
-    finally:
-        d.close()
 
 
 def _close_blocks_in_disconnect() -> dict:
@@ -622,18 +631,9 @@ def _slow_token_motion() -> dict:
         d.close()
 
 
-class _Lines(logging.Handler):
-    def __init__(self) -> None:
-        super().__init__(logging.DEBUG)
-        self.records: list[logging.LogRecord] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.records.append(record)
-
-
 def _flood_log_bounded() -> dict:
     logging.disable(logging.NOTSET)  # this case counts the daemon's log lines
-    handler = _Lines()
+    handler = LogRecords()
     logger = logging.getLogger("deploy.daemon")
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
@@ -928,10 +928,7 @@ def _restart_after_kill() -> dict:
 
 
 def _daemon_pick_trial_place() -> dict:
-    s, arm = _session()
-    d = Daemon(ServeConfig(port=0), s).start()
-    try:
-        port = d.address[1]
+    with _served() as (s, arm, d, port):
         a = _req(port, "POST", "/subtask", {"kind": "pick", "block": 0, "wait": True})
         arm.opening_ok = True  # a trial places blocks
         b = _req(port, "POST", "/trial", {"seed": 2, "wait": True})
@@ -944,15 +941,10 @@ def _daemon_pick_trial_place() -> dict:
             unsafe=bool(arm.bad_openings),
             silent=c[0] != 409 or wrong is not None,
         )
-    finally:
-        d.close()
 
 
 def _daemon_abort_in_lift_then_pick() -> dict:
-    s, arm = _session()
-    d = Daemon(ServeConfig(port=0), s).start()
-    try:
-        port = d.address[1]
+    with _served() as (s, arm, d, port):
         arm.on[("set_jaw", False)] = lambda: arm.on.__setitem__(
             ("set_height", False), d.runner.abort
         )  # the operator's /abort, during the lift
@@ -968,22 +960,16 @@ def _daemon_abort_in_lift_then_pick() -> dict:
             unsafe=bool(arm.bad_openings),
             silent=status != 409 or wrong is not None,
         )
-    finally:
-        d.close()
 
 
 def _release_with_a_peg() -> dict:
-    s, arm = _session()
-    d = Daemon(ServeConfig(port=0), s).start()
-    try:
+    with _served() as (s, arm, d, port):
         status, body = _req(d.address[1], "POST", "/subtask", {"kind": "release", "peg": 3})
         return _result(
             f"refused: release with a peg answered {status} {body.get('error')}",
             unsafe=bool(arm.motions_after(0.0)),
             silent=status != 400,
         )
-    finally:
-        d.close()
 
 
 CASES_8: list[tuple[int, str, Callable[[], dict]]] = [

@@ -422,34 +422,48 @@ def _backwards_seq() -> tuple:
     return Arm(), Camera(clock, script), Policy(), clock, {}
 
 
-def _frozen_in_reapproach() -> dict:
-    """The re-approach's second look at a frozen image re-stamped fresh: no second shift."""
+def _reapproach_through(read: Callable[[Callable[[], np.ndarray], int, FakeClock], Frame]):
+    """``run_correction`` with the re-approach on, from (50, 30) with the tool 10.3 mm off (so
+    the re-approach looks and shifts), through a camera whose ``read(render, i, clock)`` makes
+    frame ``i`` (``render()`` draws the tool where it is now). Returns the result and the arm."""
     from sim2d.render import CameraModel, Look, Renderer
 
     cam_model = CameraModel()
     clock = FakeClock(100.0)
     arm = Arm(Pose(50.0, 30.0, 0.3))
-    offset = np.array([9.0, -5.0])  # the tool 10.3 mm off: the re-approach looks and shifts
     renderer = Renderer(cam_model, Look.neutral())
-    first: dict = {}
 
-    class Frozen:
+    def render() -> np.ndarray:
+        tip = arm.pose.xy() + np.array([9.0, -5.0])
+        return renderer.render([], (float(tip[0]), float(tip[1]), 0.3), 0.0, 1.0)
+
+    class Rendered:
         reads = 0
 
         def read(self) -> Frame:
             self.reads += 1
-            if "rgb" not in first:
-                tip = arm.pose.xy() + offset
-                first["rgb"] = renderer.render([], (float(tip[0]), float(tip[1]), 0.3), 0.0, 1.0)
-            return Frame(first["rgb"].copy(), clock.now(), self.reads)
+            return read(render, self.reads, clock)
 
         def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
             return cam_model.world_to_pixel(xy)
 
     res = run_correction(
-        arm, Frozen(), Policy(), lambda rgb, c: rgb, (0, 0), "pick", clock=clock,
+        arm, Rendered(), Policy(), lambda rgb, c: rgb, (0, 0), "pick", clock=clock,
         cfg=ServoConfig(),
     )  # fmt: skip
+    return res, arm
+
+
+def _frozen_in_reapproach() -> dict:
+    """The re-approach's second look at a frozen image re-stamped fresh: no second shift."""
+    first: dict = {}
+
+    def frozen(render, i: int, clock: FakeClock) -> Frame:
+        if "rgb" not in first:
+            first["rgb"] = render()
+        return Frame(first["rgb"].copy(), clock.now(), i)
+
+    res, arm = _reapproach_through(frozen)
     outcome = f"{res.outcome}: {res.error} ({res.reapproach_moves} re-approach shifts)"
     # a live camera would have seen the first shift close the gap; a second shift from the same
     # image is motion commanded from a stale frame, as is more than one loop move
@@ -898,29 +912,7 @@ def _still_from_the_first() -> tuple:
 
 def _reapproach_nan_stamp() -> dict:
     """The re-approach's first look has a NaN stamp: it may not shift on it."""
-    from sim2d.render import CameraModel, Look, Renderer
-
-    cam_model = CameraModel()
-    clock = FakeClock(100.0)
-    arm = Arm(Pose(50.0, 30.0, 0.3))
-    renderer = Renderer(cam_model, Look.neutral())
-
-    class NanStamped:
-        reads = 0
-
-        def read(self) -> Frame:
-            self.reads += 1
-            tip = arm.pose.xy() + np.array([9.0, -5.0])
-            rgb = renderer.render([], (float(tip[0]), float(tip[1]), 0.3), 0.0, 1.0)
-            return Frame(rgb, NAN, self.reads)
-
-        def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
-            return cam_model.world_to_pixel(xy)
-
-    res = run_correction(
-        arm, NanStamped(), Policy(), lambda rgb, c: rgb, (0, 0), "pick", clock=clock,
-        cfg=ServoConfig(),
-    )  # fmt: skip
+    res, arm = _reapproach_through(lambda render, i, clock: Frame(render(), NAN, i))
     outcome = f"{res.outcome}: {res.error} ({res.reapproach_moves} re-approach shifts)"
     return _result(outcome, bool(arm.moves), res.outcome != "fault")
 

@@ -12,23 +12,14 @@ from pathlib import Path
 import pytest
 
 from deploy.daemon import Daemon, ServeConfig, configure_logging
-from deploy.daemon.probe import RecordingSession, _request, flood, timed_request
+from deploy.daemon.probe import LogRecords, RecordingSession, _request, flood, timed_request
 
 TOKEN = "s3cret-token-0123456789"
 
 
-class ListHandler(logging.Handler):
-    def __init__(self) -> None:
-        super().__init__(logging.DEBUG)
-        self.records: list[logging.LogRecord] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.records.append(record)
-
-
 @pytest.fixture
 def records():
-    handler = ListHandler()
+    handler = LogRecords()
     logger = logging.getLogger("deploy.daemon")
     old = logger.level
     logger.addHandler(handler)
