@@ -22,6 +22,15 @@ def refused_naming(
     return msg
 
 
+def refuses_field(
+    load: Callable[[Path], object], path: Path, field: str, value: str,
+    error: type[Exception] = ValueError,
+) -> str:  # fmt: skip
+    """Writes ``field = value`` (TOML) alone to ``path``; then as `refused_naming`."""
+    path.write_text(f"{field} = {value}\n")
+    return refused_naming(load, path, field, error)
+
+
 def refused_at_once(
     load: Callable[[Path], object], path: Path, timeout: float = 3.0
 ) -> BaseException:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from refusals import refused_at_once, refused_naming
+from refusals import refused_at_once, refuses_field
 from test_dvrk import SeqCamera, StepClock
 
 import deploy.robot.fake_dvrk as kdl
@@ -127,9 +127,7 @@ BAD_FIELDS = [
 
 @pytest.mark.parametrize(("field", "value"), BAD_FIELDS)
 def test_dvrk_config_file_refuses_bad_values(tmp_path: Path, field: str, value: str) -> None:
-    p = tmp_path / "psm.toml"
-    p.write_text(f"{field} = {value}\n")
-    refused_naming(load_dvrk_config, p, field)
+    refuses_field(load_dvrk_config, tmp_path / "psm.toml", field, value)
 
 
 def test_dvrk_config_in_code_refuses_bad_values() -> None:

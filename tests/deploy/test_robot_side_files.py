@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from refusals import refused_at_once, refused_naming
+from refusals import refused_at_once, refused_naming, refuses_field
 
 from deploy.vision.camera import CameraConfig, load_camera_config
 from deploy.vision.registration import (
@@ -151,9 +151,7 @@ BAD_CAMERA = [
 
 @pytest.mark.parametrize(("field", "value"), BAD_CAMERA)
 def test_camera_config_refuses_bad_fields(tmp_path: Path, field: str, value: str) -> None:
-    p = tmp_path / "camera.toml"
-    p.write_text(f"{field} = {value}\n")
-    refused_naming(load_camera_config, p, field)
+    refuses_field(load_camera_config, tmp_path / "camera.toml", field, value)
 
 
 def test_camera_config_json_errors_name_the_file(tmp_path: Path) -> None:

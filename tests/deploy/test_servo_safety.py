@@ -318,12 +318,18 @@ def in_thread(fn, limit_s: float = 5.0):
     return res, time.monotonic() - t0
 
 
-@pytest.mark.parametrize("what", ["read", "query"])
-def test_a_blocked_call_is_a_fault_by_its_deadline(what) -> None:
+def blocked_at(what: str, at: int) -> tuple[FakeClock, PointRobot, LiveCamera, BlockingPolicy]:
+    """A loop whose camera read (``what`` = "read") or policy query ("query") hangs from call
+    ``at`` on; release both ``block`` events when done."""
     clock = FakeClock(100.0)
     robot = PointRobot(clock)
-    cam = LiveCamera(clock, block_at=3 if what == "read" else None)
-    pol = BlockingPolicy(robot, at=3 if what == "query" else 10**9)
+    cam = LiveCamera(clock, block_at=at if what == "read" else None)
+    return clock, robot, cam, BlockingPolicy(robot, at=at if what == "query" else 10**9)
+
+
+@pytest.mark.parametrize("what", ["read", "query"])
+def test_a_blocked_call_is_a_fault_by_its_deadline(what) -> None:
+    clock, robot, cam, pol = blocked_at(what, 3)
     deadlines = {"read_timeout_s": 0.2, "query_timeout_s": 0.2}
     try:
         res, wall = in_thread(lambda: run(robot, cam, pol, clock, **deadlines))
@@ -339,10 +345,7 @@ def test_a_blocked_call_is_a_fault_by_its_deadline(what) -> None:
 
 @pytest.mark.parametrize("what", ["read", "query"])
 def test_abort_is_honoured_within_a_tick_while_a_call_is_blocked(what) -> None:
-    clock = FakeClock(100.0)
-    robot = PointRobot(clock)
-    cam = LiveCamera(clock, block_at=2 if what == "read" else None)
-    pol = BlockingPolicy(robot, at=2 if what == "query" else 10**9)
+    clock, robot, cam, pol = blocked_at(what, 2)
     abort = threading.Event()
     stamp: dict = {}
     holds: list[float] = []
