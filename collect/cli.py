@@ -351,7 +351,7 @@ def _add_sim(sub: Any) -> None:
     )  # fmt: skip
     cc.add_no_progress(s)
     cc.add_json(s, "the session summary")
-    s.set_defaults(func=cmd_sim)
+    s.set_defaults(func=cmd_sim, resumable=True)  # Ctrl-C says: rerun to resume
 
 
 def _add_teleop(sub: Any) -> None:

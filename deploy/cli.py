@@ -26,7 +26,7 @@ from deploy.daemon import add_serve_args
 from deploy.policy.servo import ServoConfig
 from deploy.rig.hardware import add_hardware_args
 from deploy.sweeps.cli import add_sweep_args
-from deploy.trials.eval import EvalConfig, evaluate
+from deploy.trials.eval import EvalConfig, EvalInterrupted, evaluate
 from deploy.trials.stats import format_rate
 
 PROG = "ivs-deploy"
@@ -178,7 +178,18 @@ def cmd_eval(a: argparse.Namespace) -> int:
         from deploy.trials.plots import pyplot
 
         pyplot()  # no matplotlib: say so now, not after the trials
-    summary, _ = evaluate(cfg, progress=not a.no_progress)
+    try:
+        summary, _ = evaluate(cfg, progress=not a.no_progress)
+    except EvalInterrupted as e:  # keep what finished: the table and --json of those trials
+        done = e.summary
+        cc.emit(done, a.json, lambda: format_summary(done))
+        n, first = len(e.trials), cfg.seed
+        print(
+            f"{PROG}: interrupted after {n} of {e.asked} trials: seeds {first}..{first + n - 1} "
+            "are in the table" + (f" and {a.json}" if a.json and str(a.json) != "-" else ""),
+            file=sys.stderr,
+        )
+        return cc.EXIT_INTERRUPTED
     cc.emit(summary, a.json, lambda: format_summary(summary))
     if a.plot:
         from deploy.trials.plots import plot_eval

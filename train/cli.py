@@ -44,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
 
     d_model = ModelConfig()
     f = sub.add_parser("fit", help="train (or resume) an ensemble on a demo store")
+    f.set_defaults(resumable=True)  # Ctrl-C says: rerun to resume (the last finished epoch)
     f.add_argument("--data", required=True, help="demo store directory")
     f.add_argument("--out", required=True, help="run directory (resumed if it holds this run)")
     f.add_argument("--ensemble", type=int, default=d_model.members, help="members k")

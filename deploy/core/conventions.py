@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+EXIT_INTERRUPTED = 130  # Ctrl-C: 128 + SIGINT, as a shell reports it
 
 
 class StderrHandler(logging.StreamHandler):
@@ -196,6 +197,7 @@ def run(
     what happens to the exit code of the convention."""
     ap = build()
     verbose = False
+    args: argparse.Namespace | None = None
     try:
         args = ap.parse_args(argv)  # exits 2 on a usage error (0 after --help / --version)
         logging.basicConfig(
@@ -214,8 +216,9 @@ def run(
         quiet_broken_pipe()
         return EXIT_OK
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return 130
+        again = " (rerun the same command to resume)" if getattr(args, "resumable", False) else ""
+        print(f"{prog}: interrupted{again}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except Exception as e:  # a runtime error: one line, the traceback only with -v
         if verbose:
             logging.getLogger(prog).exception("traceback")

@@ -75,4 +75,4 @@ def add_sweep_args(sub) -> None:
     s.add_argument("--no-plot", action="store_true", help="do not draw sweep.png")
     cc.add_json(s, "the run's manifest (cells, keys, trials run, outputs)")
     cc.add_no_progress(s)
-    s.set_defaults(func=cmd_sweep)
+    s.set_defaults(func=cmd_sweep, resumable=True)  # Ctrl-C says: rerun to resume

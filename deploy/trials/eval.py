@@ -7,6 +7,7 @@ import hashlib
 import logging
 import multiprocessing as mp
 import os
+import signal
 import stat
 import time
 from collections.abc import Callable
@@ -98,9 +99,23 @@ def _worker(args: tuple[EvalConfig, int]) -> tuple[TrialResult, list[dict]]:
 
 
 def _init_worker(level: int) -> None:
-    """Workers log at the parent's level (a spawned process starts unconfigured)."""
+    """Workers log at the parent's level (a spawned process starts unconfigured) and leave
+    Ctrl-C to the parent: the terminal sends SIGINT to the whole process group, and the parent
+    alone decides what an interrupt keeps (``EvalInterrupted``); a worker that took it too would
+    die printing its own traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger().setLevel(level)
+
+
+class EvalInterrupted(KeyboardInterrupt):
+    """Ctrl-C during `evaluate` after at least one trial finished: ``summary`` and ``trials``
+    are those of the finished trials, which are the first seeds in order (``summary
+    ["interrupted"]`` says how many of how many)."""
+
+    def __init__(self, summary: dict, trials: list[TrialResult], asked: int) -> None:
+        super().__init__(f"interrupted after {len(trials)} of {asked} trials")
+        self.summary, self.trials, self.asked = summary, trials, asked
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialResult]]:
@@ -115,19 +130,28 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.trials, desc=f"{cfg.policy}@{Path(cfg.instrument).stem}", unit="trial")
-    if workers <= 1:
-        for s in seeds:
-            results.append(run_one_trial(cfg, s))
-            if bar:
-                bar.update()
-    else:
-        ctx = mp.get_context("spawn" if cfg.policy == "ivs" else "fork")
-        level = logging.getLogger().getEffectiveLevel()
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(level,)) as pool:
-            for r in pool.imap(_worker, [(cfg, s) for s in seeds]):
-                results.append(r)
+    try:
+        if workers <= 1:
+            for s in seeds:
+                results.append(run_one_trial(cfg, s))
                 if bar:
                     bar.update()
+        else:
+            ctx = mp.get_context("spawn" if cfg.policy == "ivs" else "fork")
+            level = logging.getLogger().getEffectiveLevel()
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(level,)) as pool:
+                for r in pool.imap(_worker, [(cfg, s) for s in seeds]):  # in seed order
+                    results.append(r)
+                    if bar:
+                        bar.update()
+    except KeyboardInterrupt:  # the pool is terminated on the way out of its block
+        if bar:
+            bar.close()
+        if not results:
+            raise
+        summary = summarize_cell(cfg, results, time.perf_counter() - t0, prov)
+        summary["interrupted"] = {"trials_done": len(results), "trials_asked": cfg.trials}
+        raise EvalInterrupted(summary, [r[0] for r in results], cfg.trials) from None
     if bar:
         bar.close()
     summary = summarize_cell(cfg, results, time.perf_counter() - t0, prov)

@@ -159,12 +159,14 @@ class StillRobot:
 
 
 class Camera:
+    """A live camera: each frame differs from the last (a repeated image would be stale)."""
+
     def __init__(self, clock: FakeClock) -> None:
         self.clock, self.seq = clock, 0
 
     def read(self) -> Frame:
         self.seq += 1
-        return Frame(np.zeros((8, 8, 3), np.uint8), self.clock.now(), self.seq)
+        return Frame(np.full((8, 8, 3), self.seq % 256, np.uint8), self.clock.now(), self.seq)
 
 
 class DisagreeingPolicy:
