@@ -115,32 +115,31 @@ def plan(spec: SweepSpec, out: Path) -> list[PlannedCell]:
 
 # --- running -----------------------------------------------------------------------------------
 def _init_worker(level: int) -> None:
+    """Workers log at the parent's level and leave Ctrl-C to the parent (the terminal sends
+    SIGINT to the whole process group): the parent keeps what finished and ends the pool."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger().setLevel(level)
 
 
 def run_local(chunks: list[Chunk], workers: int, on_done: Callable[[dict], None]) -> None:
-    """Run ``chunks`` on this machine: in this process for one worker, else a spawn pool."""
+    """Run ``chunks`` on this machine: in this process for one worker, else a spawn pool.
+    ``on_done`` runs here, in this process, for each chunk as it finishes. An exception (Ctrl-C
+    included) terminates the pool at once: the chunks in flight are lost, every chunk already
+    handed to ``on_done`` is kept (a rerun resumes from them)."""
     if workers <= 1:
         for c in chunks:
             on_done(run_chunk(c))
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     level = logging.getLogger().getEffectiveLevel()
     ctx = mp.get_context("spawn")  # onnxruntime does not survive a fork
-    with ProcessPoolExecutor(
-        workers, mp_context=ctx, initializer=_init_worker, initargs=(level,)
-    ) as ex:
-        futures = [ex.submit(run_chunk, c) for c in chunks]
-        try:
-            for f in as_completed(futures):
-                on_done(f.result())
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(level,)) as pool:
+        for res in pool.imap_unordered(run_chunk, chunks):
+            on_done(res)  # leaving the block terminates the pool (no wait for running chunks)
 
 
 def _chunks(planned: list[PlannedCell], done: dict[str, dict], size: int, code: str) -> list[Chunk]:
