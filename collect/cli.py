@@ -266,10 +266,10 @@ def cmd_sim(a: argparse.Namespace) -> int:
         over["pick_across_share"] = a.pick_across
     if over:
         stage = SimStageConfig(**over)
-    cfg = SimRecordConfig(
+    cfg = cc.usage_error(lambda: SimRecordConfig(
         out=Path(a.out), instrument=a.instrument or "A", protocol=_protocol(a), stage=stage,
         durable=a.durable, progress=not a.no_progress, allow_mixed=a.allow_mixed,
-    )  # fmt: skip
+    ))  # fmt: skip
     summary = record_sim(cfg)
     cc.emit(summary, a.json, lambda: _session_table(summary))
     return 0 if summary["session"]["complete"] else 1

@@ -194,7 +194,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
     if a.plot:
         from deploy.trials.plots import plot_eval
 
-        print(f"wrote {plot_eval([summary], a.plot)}", file=sys.stderr)
+        cc.note(f"wrote {plot_eval([summary], a.plot)}")
     return 0
 
 

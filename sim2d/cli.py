@@ -126,7 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     def add(name: str, help: str) -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=help, description=help, formatter_class=_Formatter)
+        s.add_argument("--version", action="version", version=_version())
         _verbosity(s)
+        s.set_defaults(_parser=s)
         return s
 
     s = add("snapshot", "write a picture of a scene")
@@ -162,7 +164,8 @@ def _dispatch(args: argparse.Namespace) -> None:
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(r, indent=2, sort_keys=True) + "\n")
-            print(f"wrote {args.json}", file=sys.stderr)
+            if logging.getLogger().isEnabledFor(logging.INFO):  # -q silences it
+                print(f"wrote {args.json}", file=sys.stderr)
     elif args.cmd == "profiles":
         for name in shipped_profiles():
             print(f"{name:6s} {load_profile(name).description}")
@@ -170,7 +173,7 @@ def _dispatch(args: argparse.Namespace) -> None:
             print(f"{path.stem:6s} (distribution) {load_distribution(path).description}")
     elif args.cmd == "sample-profiles":
         if args.n < 1:
-            raise ValueError(f"--n must be >= 1, got {args.n}")
+            args._parser.error(f"--n must be >= 1, got {args.n}")  # a usage error: exit 2
         dist = load_distribution(args.distribution)
         for path in write_draws(dist, args.seed, args.n, args.out):
             print(path)

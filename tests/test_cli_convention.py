@@ -35,7 +35,7 @@ RUNTIME_ERRORS = {
 
 
 # The daemon's own flags of `ivs-deploy serve` that do not yet follow the convention.
-SERVE_PENDING = {"log_level"}
+SERVE_PENDING: set[str] = set()
 
 
 def _exit_code(main, argv: list[str]) -> int:
@@ -134,3 +134,64 @@ def test_log_levels() -> None:
     assert cli_common.log_level(ns(verbose=1, quiet=0)) == 10
     assert cli_common.log_level(ns(verbose=0, quiet=1)) == 30
     assert cli_common.log_level(ns(verbose=0, quiet=2)) == 40
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_version_after_any_subcommand(tool: str, capsys) -> None:
+    build, main, _ = TOOLS[tool]
+    want = cli_common.version_string(tool).split(" ", 1)[1]
+    for name, _p in list(_parsers(build(), tool))[1:]:
+        argv = name.split()[1:] + ["--version"]
+        assert _exit_code(main, argv) == 0, name
+        assert capsys.readouterr().out.strip() == f"{tool} {want}", name
+
+
+# Values out of their range: usage errors (exit 2, the subcommand's usage line), before any work.
+OUT_OF_RANGE = [
+    ("ivs-collect", ["sim", "--out", "{tmp}/store", "--reps", "0"], "reps"),
+    ("ivs-collect", ["sim", "--out", "{tmp}/store", "--pegs", "12"], "pegs"),
+    ("ivs-collect", ["sim", "--out", "{tmp}/store", "--subtasks", "pik"], "subtasks"),
+    ("ivs-train", ["fit", "--data", "{tmp}/none", "--out", "{tmp}/run", "--epochs", "0"], "epochs"),
+    ("ivs-train", ["fit", "--data", "{tmp}/none", "--out", "{tmp}/run", "--ensemble", "0"],
+     "members"),
+    ("ivs-sim", ["sample-profiles", "lnd_1to2x", "--n", "0", "--out", "{tmp}/draws"], "--n"),
+    ("ivs-deploy", ["eval", "--trials", "0"], "--trials"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("tool", "argv", "word"), OUT_OF_RANGE)
+def test_a_value_out_of_range_is_a_usage_error_before_any_work(
+    tool: str, argv: list[str], word: str, tmp_path: Path, capsys
+) -> None:
+    _, main, _ = TOOLS[tool]
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own error() exits
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"usage: {tool} {argv[0]}" in err, err  # the subcommand's usage, not the tool's
+    assert word in err.splitlines()[-1] and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []  # nothing was made
+
+
+def test_quiet_hides_the_wrote_lines(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "e.json"
+    argv = ["eval", "--policy", "uncal", "--trials", "1", "--no-progress", "--json", str(out)]
+    assert deploy.cli.main(argv) == 0
+    assert f"wrote {out}" in capsys.readouterr().err
+    assert deploy.cli.main([*argv, "-q"]) == 0
+    assert "wrote" not in capsys.readouterr().err and out.exists()
+
+
+def test_serve_takes_its_log_level_from_v_and_q() -> None:
+    from deploy.daemon.args import _log_options
+
+    p = deploy.cli.build_parser()
+
+    def level(*flags: str) -> str:
+        return _log_options(p.parse_args(["serve", "--model", "m.onnx", *flags]))["log_level"]
+
+    assert level() == "INFO" and level("-v") == "DEBUG" and level("-q") == "WARNING"
+    assert level("-qqq") == "ERROR" and level("-q", "--log-level", "DEBUG") == "DEBUG"

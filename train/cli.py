@@ -190,7 +190,7 @@ def build_fit_config(a: argparse.Namespace) -> FitConfig:
 def cmd_fit(a: argparse.Namespace) -> int:
     from train.fit import fit
 
-    res = fit(build_fit_config(a))
+    res = fit(cc.usage_error(lambda: build_fit_config(a)))
     ens = res.final.get("ensemble", {})
     out = {
         "run": str(res.run_dir),

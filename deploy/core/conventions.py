@@ -106,16 +106,21 @@ def add_verbosity(p: argparse.ArgumentParser) -> None:
 
 
 def subparsers(p: argparse.ArgumentParser) -> Any:
-    """The subcommand group; its parsers get the shared formatter and ``-v`` / ``-q``."""
+    """The subcommand group; its parsers get the shared formatter, ``-v`` / ``-q``, ``--version``
+    (also after the subcommand) and remember themselves, so that a `UsageError` prints the
+    subcommand's usage line."""
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     add = sub.add_parser
+    version = version_string(p.prog)
 
     def add_parser(name: str, **kw: Any) -> argparse.ArgumentParser:
         kw.setdefault("formatter_class", HelpFormatter)
         if "help" in kw:
             kw.setdefault("description", kw["help"])
         s = add(name, **kw)
+        s.add_argument("--version", action="version", version=version)
         add_verbosity(s)
+        s.set_defaults(_parser=s)
         return s
 
     sub.add_parser = add_parser
@@ -139,6 +144,21 @@ def log_level(args: argparse.Namespace) -> int:
     return min(max(logging.INFO + 10 * steps, logging.DEBUG), logging.CRITICAL)
 
 
+def note(text: str) -> None:
+    """A line for the user on stderr (``wrote PATH``), silenced by ``-q`` like INFO logs."""
+    if logging.getLogger().isEnabledFor(logging.INFO):
+        print(text, file=sys.stderr)
+
+
+def usage_error(what: Callable[[], Any]) -> Any:
+    """``what()``, its ``ValueError`` turned into a `UsageError` (exit 2): for building a
+    config from flags, where a value out of range is the user's flag, not a runtime failure."""
+    try:
+        return what()
+    except ValueError as e:
+        raise UsageError(one_line(e)) from None
+
+
 def emit(result: Any, json_path: Path | None, table: Callable[[], str] | str) -> None:
     """Print the human table, and write ``result`` as JSON where ``--json`` asks."""
     if json_path is not None and str(json_path) == "-":
@@ -149,7 +169,7 @@ def emit(result: Any, json_path: Path | None, table: Callable[[], str] | str) ->
         print(text)
     if json_path is not None:
         write_json(result, json_path)
-        print(f"wrote {json_path}", file=sys.stderr)
+        note(f"wrote {json_path}")
 
 
 def check_out(path: str | Path | None, flag: str) -> None:
@@ -209,7 +229,7 @@ def run(
         sys.stdout.flush()
         return int(rc or 0)
     except UsageError as e:
-        ap.print_usage(sys.stderr)
+        getattr(args, "_parser", ap).print_usage(sys.stderr)
         print(f"{prog}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:

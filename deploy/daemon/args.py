@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from deploy.core import conventions as cc
 from deploy.core.files import read_regular_text
 from deploy.daemon.config import TOKEN_ENV, DaemonConfigError, ServeConfig, check_bind
 from deploy.daemon.logs import configure_logging
@@ -107,9 +108,9 @@ def add_serve_args(
     )  # fmt: skip
     g.add_argument(
         "--log-level",
-        default="INFO",
+        default=None,
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-        help="log threshold",
+        help="log threshold (None: INFO, one level down per -v, up per -q, as every tool)",
     )
     g.add_argument("--plain-logs", action="store_true", help="human-readable logs, not JSON")
     parser.set_defaults(func=cmd_serve, session_factory=session_factory)
@@ -150,13 +151,19 @@ def serve_config_from_args(args: argparse.Namespace) -> ServeConfig:
     )
 
 
+def _level_of_verbosity(args: argparse.Namespace) -> str:
+    """-v / -q as every tool reads them, clamped to the daemon's DEBUG..ERROR."""
+    level = min(max(cc.log_level(args), logging.DEBUG), logging.ERROR)
+    return logging.getLevelName(level)
+
+
 def _log_options(args: argparse.Namespace) -> dict[str, Any]:
     mb = args.log_max_mb
     if not (isinstance(mb, float) and 0 < mb < 1e6):
         raise DaemonConfigError(f"--log-max-mb must be a positive size in MiB, got {mb!r}")
     return {
         "log_file": args.log_file,
-        "log_level": args.log_level,
+        "log_level": args.log_level or _level_of_verbosity(args),
         "log_json": not args.plain_logs,
         "log_max_bytes": int(mb * 2**20),
         "log_backups": args.log_backups,

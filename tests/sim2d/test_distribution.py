@@ -115,7 +115,9 @@ def test_sample_profiles_cli_writes_loadable_draws(tmp_path, capsys) -> None:
     )
     written = capsys.readouterr().out.split()
     assert len(written) == 2 and all(load_profile(p).name.startswith("lnd-9-") for p in written)
-    assert main(["sample-profiles", "lnd_1to2x", "--n", "0", "--out", str(tmp_path)]) == 1
+    with pytest.raises(SystemExit) as e:  # a usage error, as argparse's own
+        main(["sample-profiles", "lnd_1to2x", "--n", "0", "--out", str(tmp_path)])
+    assert e.value.code == 2
 
 
 BASED = """
