@@ -321,9 +321,15 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", choices=["uncal", "ivs", "cal"], default="uncal", help="policy")
     p.add_argument("--instrument", default="A", help="profile name (A, B, C, ideal) or TOML path")
     p.add_argument("--model", default=None, help="ONNX ensemble for --policy ivs")
-    p.add_argument("--ensemble-size", type=int, default=None, help="use the first K members")
-    p.add_argument("--omega", type=float, default=None, help="termination threshold override")
-    p.add_argument("--kappa", type=int, default=None, help="members that must agree override")
+    p.add_argument(
+        "--ensemble-size", type=int, default=None, help="use the first K members (unset: all)"
+    )
+    p.add_argument(
+        "--omega", type=float, default=None, help="termination threshold (unset: the model's)"
+    )
+    p.add_argument(
+        "--kappa", type=int, default=None, help="members that must agree (unset: the model's)"
+    )
     p.add_argument(
         "--confirm-ticks", type=int, default=None, metavar="N",
         help="a termination vote must hold on N frames in a row (default 1, the paper's rule; "

@@ -73,11 +73,14 @@ PROG = "ivs-sim"
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """As ``deploy.core.conventions.HelpFormatter``: defaults on every optional flag with a value."""
+    """As ``deploy.core.conventions.HelpFormatter``: defaults on every optional flag with a value
+    but None (whose help says what unset means), floats to six digits."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.required or action.nargs == 0:
+        if action.required or action.nargs == 0 or action.default is None:
             return action.help
+        if isinstance(action.default, float) and action.help and "%(default)" not in action.help:
+            return f"{action.help} (default: {action.default:.6g})"
         return super()._get_help_string(action)
 
 

@@ -195,3 +195,28 @@ def test_serve_takes_its_log_level_from_v_and_q() -> None:
 
     assert level() == "INFO" and level("-v") == "DEBUG" and level("-q") == "WARNING"
     assert level("-qqq") == "ERROR" and level("-q", "--log-level", "DEBUG") == "DEBUG"
+
+
+def test_fits_flag_defaults_are_the_configs_defaults() -> None:
+    """What `fit --help` shows is what a run with no flags uses: the FitConfig built from the
+    bare command equals the dataclasses' own defaults, field by field."""
+    from dataclasses import asdict
+
+    from deploy.policy.preprocess import PreprocessConfig
+    from train.fit import FitConfig
+    from train.model import ModelConfig
+
+    a = train.cli._parser().parse_args(["fit", "--data", "d", "--out", "o"])
+    built = asdict(train.cli.build_fit_config(a))
+    plain = asdict(FitConfig(data="d", out="o", model=ModelConfig(), preprocess=PreprocessConfig()))
+    assert built == plain
+
+
+def test_no_flag_shows_a_default_of_none() -> None:
+    """A flag that is None when not given says in words what happens then; its help never shows
+    '(default: None)' (help texts read through the formatter, as --help prints them)."""
+    for tool, (build, _, _) in TOOLS.items():
+        for name, p in _parsers(build(), tool):
+            text = p.format_help()
+            assert "(default: None)" not in text, f"{name}: {text}"
+            assert "0.16666666" not in text and "0.83333333" not in text, name  # floats as %g

@@ -42,29 +42,34 @@ def _parser() -> argparse.ArgumentParser:
     p = cc.parser(PROG, __doc__)
     sub = cc.subparsers(p)
 
-    d_model = ModelConfig()
+    from train.fit import FitConfig  # noqa: F811  (the flags' defaults are the config's own)
+
+    # The flags' defaults are the configs' own, so that --help shows what a run uses.
+    d_model, d_fit, d_pre = ModelConfig(), FitConfig(data="", out=""), PreprocessConfig()
     f = sub.add_parser("fit", help="train (or resume) an ensemble on a demo store")
     f.set_defaults(resumable=True)  # Ctrl-C says: rerun to resume (the last finished epoch)
     f.add_argument("--data", required=True, help="demo store directory")
     f.add_argument("--out", required=True, help="run directory (resumed if it holds this run)")
     f.add_argument("--ensemble", type=int, default=d_model.members, help="members k")
-    f.add_argument("--epochs", type=int, default=None, help="epochs (None: FitConfig's)")
+    f.add_argument("--epochs", type=int, default=d_fit.epochs, help="epochs")
     f.add_argument("--seed", type=int, default=0, help="seed of the members' splits and weights")
-    f.add_argument("--batch-size", type=int, default=None, help="frames per member per step")
-    f.add_argument("--lr", type=float, default=None, help="learning rate (None: FitConfig's)")
-    f.add_argument("--mu", type=float, default=None, help="termination loss weight")
     f.add_argument(
-        "--nu", type=float, default=None, metavar="MM", help="termination label radius (mm)"
+        "--batch-size", type=int, default=d_fit.batch_size, help="frames per member per step"
+    )
+    f.add_argument("--lr", type=float, default=d_fit.lr, help="peak learning rate (AdamW)")
+    f.add_argument("--mu", type=float, default=d_fit.mu, help="termination loss weight")
+    f.add_argument(
+        "--nu", type=float, default=d_fit.nu_mm, metavar="MM", help="termination label radius"
     )
     f.add_argument(
         "--lambda",
         dest="lambda_mm",
         type=float,
-        default=None,
+        default=d_fit.lambda_mm,
         metavar="MM",
-        help="action label length (mm)",
+        help="action label length",
     )
-    f.add_argument("--threads", type=int, default=None, help="torch threads (CPU)")
+    f.add_argument("--threads", type=int, default=d_fit.threads, help="torch threads (CPU)")
     f.add_argument(
         "--device",
         choices=DEVICES,
@@ -75,26 +80,43 @@ def _parser() -> argparse.ArgumentParser:
         "--precision",
         choices=PRECISIONS,
         default="auto",
-        help="step precision: auto = fp32 on the CPU, bf16 (or fp16 + gradient scaling) on CUDA",
-    )
-    f.add_argument("--channels", type=_ints, default=None, help="conv channels, e.g. 16,32,64,64")
-    f.add_argument("--hidden", type=int, default=None, help="dense head width")
-    f.add_argument("--dropout", type=float, default=None, help="dense dropout (None: model's)")
-    f.add_argument("--first-stride", type=int, default=None, help="stride of the first conv")
-    f.add_argument(
-        "--val-fraction", type=float, default=None, help="trajectories held out for validation"
+        help="step precision: auto = bf16 on a CPU with AMX tiles, else fp32 on the CPU; bf16 (or "
+        "fp16 + gradient scaling) on CUDA",
     )
     f.add_argument(
-        "--member-fraction", type=float, default=None, help="trajectories each member trains on"
+        "--channels", type=_ints, default=",".join(map(str, d_model.channels)),
+        help="conv channels, comma-separated",
+    )  # fmt: skip
+    f.add_argument("--hidden", type=int, default=d_model.hidden, help="dense head width")
+    f.add_argument("--dropout", type=float, default=d_model.dropout, help="dense dropout")
+    f.add_argument(
+        "--first-stride", type=int, default=d_model.first_stride, help="stride of the first conv"
     )
-    f.add_argument("--max-steps", type=int, default=None, help="cap steps per epoch (smoke runs)")
-    f.add_argument("--crop-size", type=int, default=None, help="preprocessing crop side (px)")
-    f.add_argument("--radius-px", type=float, default=None, help="colour-crop radius (px)")
+    f.add_argument(
+        "--val-fraction", type=float, default=d_fit.val_fraction,
+        help="trajectories held out for validation",
+    )  # fmt: skip
+    f.add_argument(
+        "--member-fraction", type=float, default=d_fit.member_fraction,
+        help="trajectories each member trains on",
+    )  # fmt: skip
+    f.add_argument(
+        "--max-steps", type=int, default=None, help="cap steps per epoch (smoke runs; unset: none)"
+    )
+    f.add_argument(
+        "--crop-size", type=int, default=d_pre.crop_size, help="preprocessing crop side (px)"
+    )
+    f.add_argument(
+        "--radius-px", type=float, default=d_pre.radius_px, help="colour-crop radius (px)"
+    )
     f.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
     cc.add_no_progress(f)
     cc.add_json(f, "the run summary")
     f.add_argument("--fresh", action="store_true", help="fail instead of resuming a run in --out")
-    f.add_argument("--stop-after", type=int, default=None, help="end after N epochs (resumable)")
+    f.add_argument(
+        "--stop-after", type=int, default=None,
+        help="end after N epochs (resumable; unset: run them all)",
+    )  # fmt: skip
     f.add_argument(
         "--skip-bad-episodes",
         action="store_true",
@@ -110,8 +132,16 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         help="crops to run through onnx.reference (0 = skip; slow on full-size models)",
     )
-    e.add_argument("--omega", type=float, default=None, help="default termination threshold")
-    e.add_argument("--kappa", type=int, default=None, help="default members that must agree")
+    e.add_argument(
+        "--omega", type=float, default=None,
+        help=f"the model's termination threshold (unset: the run's, {d_fit.omega:g} unless it "
+        "was fitted with another)",
+    )  # fmt: skip
+    e.add_argument(
+        "--kappa", type=int, default=None,
+        help=f"the model's members that must agree, at most the run's k (unset: the run's, "
+        f"{d_fit.kappa} capped at k)",
+    )  # fmt: skip
     e.add_argument(
         "--uncertainty-quantile",
         type=float,

@@ -289,6 +289,10 @@ def export(
             f"{run_dir}: refusing to export: {'; '.join(reasons)}. Pass --allow-partial to"
             " export it anyway (recorded in the model's metadata; deploy refuses untrained heads)"
         )
+    if kappa is not None and int(kappa) > cfg.members:
+        raise ValueError(
+            f"--kappa {kappa}: more members must agree than {run_dir} has ({cfg.members})"
+        )
     for why in reasons:
         log.warning("%s: exporting a partial run (--allow-partial): %s", run_dir, why)
     last = meta["history"][-1] if meta.get("history") else {}

@@ -53,11 +53,15 @@ class UsageError(Exception):
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """Keeps the description's line breaks and appends ``(default: ...)`` to every flag that
-    takes a value and is not required (an on/off switch is off by default)."""
+    takes a value and is not required (an on/off switch is off by default). A flag whose value
+    is None when not given gets no ``(default: None)``: its help says in words what happens
+    then (the model's value, the config's, off), which is what the user needs to know."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.required or action.nargs == 0:
+        if action.required or action.nargs == 0 or action.default is None:
             return action.help
+        if isinstance(action.default, float) and action.help and "%(default)" not in action.help:
+            return f"{action.help} (default: {action.default:.6g})"  # 1/6 as 0.166667
         return super()._get_help_string(action)
 
 

@@ -49,10 +49,10 @@ def add_serve_args(
             "serve",
             help="run the robot-PC daemon (HTTP/JSON control API on 127.0.0.1)",
             description="Bind the control API, load the model once, connect the backend, serve.",
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=cc.HelpFormatter,
         )
     else:
-        parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+        parser.formatter_class = cc.HelpFormatter
     m = parser.add_argument_group("model")
     m.add_argument("--model", required=True, help="the exported ONNX ensemble")
     m.add_argument(

@@ -195,3 +195,11 @@ def test_export_without_uncertainty(run: tuple[Path, Path], tmp_path: Path) -> N
     assert main(["export", "--run", str(run_dir), "--out", str(out), "--reference-frames", "0",
                  "--no-uncertainty"]) == 0  # fmt: skip
     assert "uncertainty" not in _meta(out)
+
+
+def test_a_kappa_above_the_members_is_refused_not_capped(run: tuple[Path, Path], tmp_path) -> None:
+    _, run_dir = run
+    k = json.loads((run_dir / "config.json").read_text())["model"]["members"]
+    with pytest.raises(ValueError, match=rf"--kappa {k + 1}: .*\({k}\)"):
+        export(run_dir, tmp_path / "k.onnx", reference_frames=0, kappa=k + 1)
+    assert not (tmp_path / "k.onnx").exists()
