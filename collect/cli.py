@@ -393,6 +393,8 @@ def _add_teleop(sub: Any) -> None:
 def cmd_fiducial(a: argparse.Namespace) -> int:
     from collect.fiducial import FiducialConfig, record, save
 
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
     cfg = FiducialConfig(instrument=a.instrument, samples=a.samples, seed=a.seed)
     data = record(cfg, progress=not a.no_progress)
     save(data, a.out)

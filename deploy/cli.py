@@ -230,6 +230,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
 def cmd_plot(a: argparse.Namespace) -> int:
     from deploy.trials.plots import plot_eval
 
+    cc.check_out(a.out, "--out")
     summaries = []
     for path in a.results:
         try:

@@ -155,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _dispatch(args: argparse.Namespace) -> None:
     if args.cmd == "snapshot":
+        if args.out.is_dir():  # before rendering: cv2 would only say "could not find a writer"
+            raise IsADirectoryError(f"--out {args.out}: is a folder, expected a file name")
         print(snapshot(args.instrument, args.seed, args.out))
     elif args.cmd == "bench":
         r = bench(progress=not args.no_progress)
@@ -177,6 +179,8 @@ def _dispatch(args: argparse.Namespace) -> None:
     elif args.cmd == "sample-profiles":
         if args.n < 1:
             args._parser.error(f"--n must be >= 1, got {args.n}")  # a usage error: exit 2
+        if args.out.exists() and not args.out.is_dir():
+            raise NotADirectoryError(f"--out {args.out}: is a file, expected a folder")
         dist = load_distribution(args.distribution)
         for path in write_draws(dist, args.seed, args.n, args.out):
             print(path)

@@ -220,3 +220,48 @@ def test_no_flag_shows_a_default_of_none() -> None:
             text = p.format_help()
             assert "(default: None)" not in text, f"{name}: {text}"
             assert "0.16666666" not in text and "0.83333333" not in text, name  # floats as %g
+
+
+# Outputs refused before any work: a folder where a file goes, a file where a folder goes, a
+# folder of something else. "{dir}" is an existing folder, "{file}" an existing file.
+BAD_OUTPUTS = [
+    ("ivs-train", ["export", "--run", "{run}", "--out", "{dir}"], "--out"),
+    ("ivs-train", ["calibrate", "--data", "{file}", "--out", "{dir}"], "--out"),
+    ("ivs-collect", ["fiducial", "--out", "{dir}", "--samples", "10"], "--out"),
+    ("ivs-train", ["fit", "--data", "{dir}", "--out", "{file}"], "--out"),
+    ("ivs-train", ["fit", "--data", "{dir}", "--out", "{other}"], "--out"),
+    ("ivs-train", ["fit", "--data", "{tmp}/no_store", "--out", "{tmp}/run"], "--data"),
+    ("ivs-sim", ["sample-profiles", "lnd_1to2x", "--out", "{file}"], "--out"),
+    ("ivs-sim", ["snapshot", "--out", "{dir}"], "--out"),
+    ("ivs-deploy", ["plot", "{file}", "--out", "{dir}"], "--out"),
+    ("ivs-deploy", ["sweep", "{file}", "--out", "{other}"], "--out"),
+]
+
+
+@pytest.mark.parametrize(("tool", "argv", "flag"), BAD_OUTPUTS)
+def test_bad_outputs_are_refused_before_any_work(
+    tool: str, argv: list[str], flag: str, tmp_path: Path, monkeypatch, capsys
+) -> None:
+    import collect.fiducial
+    import train.calibration
+    import train.export
+    import train.fit
+
+    def must_not_run(*a, **k):
+        raise AssertionError("the work started before the output was checked")
+
+    for mod, name in [(train.export, "export"), (train.calibration, "fit_calibration"),
+                      (collect.fiducial, "record"), (train.fit, "fit")]:  # fmt: skip
+        monkeypatch.setattr(mod, name, must_not_run)
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "file").write_text("x\n")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("someone else's\n")
+    subs = {"{dir}": "dir", "{file}": "file", "{other}": "other", "{run}": "dir"}
+    argv = [str(tmp_path / subs[a]) if a in subs else a.replace("{tmp}", str(tmp_path))
+            for a in argv]  # fmt: skip
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert TOOLS[tool][1](argv) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(f"{tool}: error: {flag} "), err
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before

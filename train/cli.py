@@ -220,7 +220,11 @@ def build_fit_config(a: argparse.Namespace) -> FitConfig:
 def cmd_fit(a: argparse.Namespace) -> int:
     from train.fit import fit
 
-    res = fit(cc.usage_error(lambda: build_fit_config(a)))
+    cfg = cc.usage_error(lambda: build_fit_config(a))
+    if not Path(a.data).is_dir():  # before --out is made: a typo leaves nothing behind
+        raise FileNotFoundError(f"--data {a.data}: no such demo store (a folder)")
+    cc.check_out_dir(a.out, "--out", ours=("config.json", "checkpoint.safetensors"), what="a run")
+    res = fit(cfg)
     ens = res.final.get("ensemble", {})
     out = {
         "run": str(res.run_dir),
@@ -244,6 +248,8 @@ def cmd_export(a: argparse.Namespace) -> int:
         raise cc.UsageError(
             f"--uncertainty-quantile must be in (0, 1), got {a.uncertainty_quantile}"
         )
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
     rep = export(
         a.run,
         a.out,
@@ -284,6 +290,8 @@ def _redraw_curves(run: Path, model: Path) -> dict[str, object]:
 def cmd_calibrate(a: argparse.Namespace) -> int:
     from train.calibration import CalFitConfig, fit_calibration
 
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
     cfg = CalFitConfig(
         data=a.data, out=a.out, window=a.window, members=a.members, steps=a.steps, seed=a.seed
     )

@@ -176,6 +176,24 @@ def emit(result: Any, json_path: Path | None, table: Callable[[], str] | str) ->
         note(f"wrote {json_path}")
 
 
+def check_out_dir(path: str | Path, flag: str, ours: tuple[str, ...] = (), what: str = "") -> None:
+    """Refuse, before any work, an output folder that is a file, cannot be made or written, or
+    (with ``ours``) already holds files of something else: a folder that exists and is not
+    empty must hold at least one of the names in ``ours`` (then it is resumed)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"{flag} {p}: is a file, expected a folder")
+    if p.is_dir():
+        if not os.access(p, os.W_OK):
+            raise PermissionError(f"{flag} {p}: cannot write into it")
+        if ours and any(p.iterdir()) and not any((p / name).exists() for name in ours):
+            raise FileExistsError(
+                f"{flag} {p}: holds other files, not {what or 'ours'}; name a new or empty folder"
+            )
+        return
+    check_out(p / "x", flag)  # the first folder that exists on the way must be writable
+
+
 def check_out(path: str | Path | None, flag: str) -> None:
     """Refuse, before any work, an output path whose folder cannot be made (a file on the way,
     or no write permission); ``-`` and None pass."""

@@ -35,8 +35,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     if a.workers < 0 or a.chunk < 1:
         raise cc.UsageError("--workers must be >= 0 and --chunk >= 1")
     cc.check_out(a.json, "--json")
-    if a.out.exists() and not a.out.is_dir():
-        raise NotADirectoryError(f"--out {a.out}: is a file, expected a folder")
+    cc.check_out_dir(a.out, "--out", ours=(".lock", "trials", "sweep.json"), what="a sweep")
     spec = load_spec(a.spec)
     if a.engine == "ray":
         from deploy.sweeps.ray_engine import import_ray
