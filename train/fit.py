@@ -402,6 +402,12 @@ def fit(cfg: FitConfig) -> FitResult:
             raise ValueError(
                 f"{run}: the usable episodes changed since this run began (split.json)"
             )
+    if len(split.val) == 0:
+        log.warning(
+            "%s: no episode is held out for validation (%d usable episodes, val_fraction %.3g):"
+            " no validation metrics, and export will refuse the run unless --allow-partial",
+            cfg.data, len(data.episodes), cfg.val_fraction,
+        )  # fmt: skip
     log.info(
         "split: %d val episodes (%d frames); members train on %s frames",
         len(split.val),

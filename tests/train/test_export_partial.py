@@ -102,3 +102,14 @@ def test_deploy_refuses_an_untrained_head(runs: dict[str, Path], tmp_path: Path)
     assert not held.valid and not held.terminate and not held.mean_action.any()
     with pytest.raises(ValueError, match="place head.*never trained"):
         refuse_untrained_heads(pol)
+
+
+def test_fit_warns_when_nothing_is_held_out(tmp_path: Path, caplog) -> None:
+    with caplog.at_level("WARNING", logger="train.fit"):
+        _run(tmp_path, "warned", val_fraction=0.0)
+    msgs = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any("no episode is held out for validation" in m for m in msgs), msgs
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="train.fit"):
+        _run(tmp_path, "held")
+    assert not any("held out" in r.getMessage() for r in caplog.records)
