@@ -134,7 +134,7 @@ def record_sim(cfg: SimRecordConfig) -> dict[str, Any]:
     summary = _summary(cfg.out, result, time.monotonic() - t0)
     summary["supervisor"] = stats.summary()
     summary["progress"] = progress_text(counts, cfg.protocol)
-    log.info("collection: %s", {k: v for k, v in summary.items() if k != "progress"})
+    log.debug("collection: %s", {k: v for k, v in summary.items() if k != "progress"})
     return summary
 
 

@@ -955,7 +955,7 @@ class DemoWriter:
         }
         self._episode_meta: dict[str, Any] | None = None
         self._frames: list[dict[str, np.ndarray]] = []
-        log.info("opened %s for writing: %d episodes, %d frames", path, n, total)
+        log.debug("opened %s for writing: %d episodes, %d frames", path, n, total)
 
     @classmethod
     def open(
@@ -1203,7 +1203,7 @@ class DemoWriter:
             self._meta[key].append(value)
         self._ends.append(total + count)
         dt = time.perf_counter() - t0
-        log.info(
+        log.debug(
             "committed episode %d (%s peg %s): %d frames in %.0f ms (%.1f ms/frame)",
             n, row["subtask"], row["peg"], count, dt * 1e3, dt * 1e3 / count,
         )  # fmt: skip

@@ -265,3 +265,28 @@ def test_bad_outputs_are_refused_before_any_work(
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and err[0].startswith(f"{tool}: error: {flag} "), err
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+def test_tables_print_values_for_people() -> None:
+    text = cli_common.table(
+        [("frames", {"pick": 21, "place": 0}), ("wall_s", 0.41209637599990856),
+         ("precision", None), ("complete", True), ("pegs", [3, 6]), ("episodes", 4)]
+    )  # fmt: skip
+    assert text.splitlines() == [
+        "frames     pick 21, place 0", "wall_s     0.4121", "precision  -",
+        "complete   yes", "pegs       3, 6", "episodes   4",
+    ]  # fmt: skip
+
+
+def test_an_ivs_trial_logs_no_line_per_correction_at_info(assets_dir: Path) -> None:
+    """Per-correction and per-episode lines are DEBUG: INFO is a handful of lines per command."""
+    argv = ["eval", "--policy", "ivs", "--model", str(assets_dir / "regress_A_k4.onnx"),
+            "--trials", "1", "--workers", "1", "--no-progress", "--json", "-"]  # fmt: skip
+    run = lambda *extra: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "deploy.cli", *argv, *extra], capture_output=True, text=True,
+        timeout=300,
+    ).stderr.splitlines()  # fmt: skip
+    info = [ln for ln in run() if ln.startswith("INFO ")]
+    assert any("loaded" in ln for ln in info) and len(info) <= 4, info
+    debug = [ln for ln in run("-v") if ln.startswith("DEBUG deploy.policy.servo: correction")]
+    assert len(debug) >= 24, len(debug)  # the lines are there at -v: start and end of each

@@ -221,12 +221,28 @@ def write_json(result: Any, path: str | Path) -> None:
     os.replace(tmp, p)
 
 
+def human(v: Any) -> str:
+    """A value as a person reads it in a table: floats to 4 significant digits, None as "-",
+    yes/no, ``{'pick': 21}`` as ``pick 21``, lists comma-separated (JSON keeps full values)."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {human(x)}" for k, x in v.items()) or "-"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(human(x) for x in v) or "-"
+    return str(v)
+
+
 def table(rows: Sequence[tuple[str, Any]]) -> str:
-    """Two aligned columns."""
+    """Two aligned columns; the values through `human`."""
     if not rows:
         return ""
     w = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+    return "\n".join(f"{k:<{w}}  {human(v)}" for k, v in rows)
 
 
 def run(

@@ -511,7 +511,7 @@ class _Correction:
     def run(self) -> CorrectionResult:
         cfg = self.cfg
         t_start = self.t_start = self.clock.now()
-        log.info(
+        log.debug(
             "correction %s: start (%.2f, %.2f) mm, crop centre (%.1f, %.1f) px, %.1f Hz, "
             "step %.2f mm, radius %.1f mm, limit %.1f s",
             self.subtask,
@@ -591,7 +591,7 @@ class _Correction:
             seen_error_mm=self.seen_error,
             queries=self.queries,
         )
-        log.info(
+        log.debug(
             "correction %s %s: %d updates, %.2f s, %.2f mm, faults %s, clips step %d radius %d",
             self.subtask,
             outcome,
@@ -640,7 +640,7 @@ class _Correction:
             last_seq = frame.seq
             tip = locate_tool_tip(frame.rgb, px_per_mm, cfg.tool_tip)
             if tip is None:
-                log.info("re-approach %s: no tool in the frame", self.subtask)
+                log.debug("re-approach %s: no tool in the frame", self.subtask)
                 return None
             # The error is the tip against where the approach meant it to be (the setpoint when
             # the correction began), so a second look measures what the first shift left.
@@ -656,7 +656,7 @@ class _Correction:
             shift = -seen * max(0.0, 1.0 - cfg.reapproach_short_mm / err)
             target, pulled = clip_to_disk(base.xy() + shift, self.approach, cfg.radius_mm)
             self.radius_clips += pulled
-            log.info(
+            log.debug(
                 "re-approach %s: tip seen %.1f mm from the approach point; shifting the setpoint "
                 "by (%.1f, %.1f) mm",
                 self.subtask,
@@ -759,7 +759,7 @@ class _Correction:
         with self.timer.section("command"):
             self._command(out, now, frame.seq, frame.t)
         if self._settled(now):
-            log.info(
+            log.debug(
                 "correction %s settled: within %.1f mm for %.1f s without a termination vote",
                 self.subtask,
                 self.cfg.settle_mm,
