@@ -1,5 +1,6 @@
 # IVS routine tasks. `just --list` shows them all. Every recipe passes extra flags on to its
-# tool (`just train --epochs 3`, `just eval-ivs --trials 5`); the tools' convention: docs/CLI.md.
+# tool (`just train --epochs 3`, `just eval-ivs B --trials 5`: a recipe's named parameters, such as
+# eval-ivs's instrument, come first); the tools' convention: docs/CLI.md.
 set shell := ["bash", "-euo", "pipefail", "-c"]
 
 py := ".venv/bin/python"
@@ -56,6 +57,7 @@ collect-sim *args:
 
 # Look at one recorded episode: a contact sheet with the tool path and the target.
 view episode="0" *args:
+    @case "{{episode}}" in -*) echo "just view: give the episode before the flags (just view 0 {{episode}} ...)" >&2; exit 2;; esac
     {{bin}}/ivs-collect view {{store}} --episode {{episode}} --out out/episode_{{episode}}.png {{args}}
 
 # Fit the k = 4 ensemble on the demo store (reads what collect-sim writes).
@@ -68,11 +70,13 @@ export *args:
 
 # Uncalibrated baseline on one instrument (UNCAL reporting seeds start at 70000).
 eval-uncal instrument="A" *args:
+    @case "{{instrument}}" in -*) echo "just eval-uncal: give the instrument before the flags (just eval-uncal A {{instrument}} ...)" >&2; exit 2;; esac
     {{bin}}/ivs-deploy eval --policy uncal --instrument {{instrument}} --trials 50 --seed 70000 --json out/uncal_{{instrument}}.json --plot out/uncal_{{instrument}}.png {{args}}
 
 # IVS on one instrument with the exported model (reporting seeds 60000+).
 eval-ivs instrument="A" *args:
-    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first (about 12 min), or copy out/reproduce/ivs_A_k4.onnx there" >&2; exit 1; }
+    @case "{{instrument}}" in -*) echo "just eval-ivs: give the instrument before the flags (just eval-ivs A {{instrument}} ...)" >&2; exit 2;; esac
+    @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first (about 12 min), or copy out/demo/ivs_A.onnx (what the README's first command writes) there" >&2; exit 1; }
     {{bin}}/ivs-deploy eval --policy ivs --model {{model}} --instrument {{instrument}} --trials 30 --seed 60000 --json out/ivs_{{instrument}}.json --plot out/ivs_{{instrument}}.png {{args}}
 
 # Where the model votes "done" on a pick, over tool positions about the grasp point (PNG + JSON).
@@ -82,6 +86,7 @@ termination-map *args:
 
 # Re-run one IVS trial and render it (seed as in eval's per-trial rows).
 replay seed="60000" *args:
+    @case "{{seed}}" in -*) echo "just replay: give the seed before the flags (just replay 60000 {{seed}} ...)" >&2; exit 2;; esac
     @test -f {{model}} || { echo "no {{model}} yet: run 'just collect-sim && just train && just export' first" >&2; exit 1; }
     {{bin}}/ivs-deploy replay --policy ivs --model {{model}} --instrument A --seed {{seed}} --out out/trial_{{seed}}.mp4 {{args}}
 
@@ -128,12 +133,14 @@ regress-model *args:
 
 # A grid of eval cells from a TOML spec, resumable (docs/SWEEP.md); `--engine ray` for Ray.
 sweep spec="sweeps/example.toml" out="out/sweep_example" *args:
+    @case "{{spec}}" in -*) echo "just sweep: give the spec before the flags (just sweep sweeps/example.toml {{spec}} ...)" >&2; exit 2;; esac
     {{bin}}/ivs-deploy sweep {{spec}} --out {{out}} {{args}}
 
 # Wall time of reproduce's 19 cells per sweep engine (local 2 workers, ray 2, local 1).
 bench-sweep *args:
+    @test -d out/reproduce || { echo "bench-sweep times the models of 'just reproduce' (out/reproduce): run it first" >&2; exit 1; }
     {{py}} scripts/bench_sweep.py --models out/reproduce {{args}}
 
-# The paper's four tables in the simulator, from an empty folder (about 20 min on 2 cores).
+# The paper's four tables in the simulator, from an empty folder (38.8 min measured on 2 cores).
 reproduce *args:
     {{py}} scripts/reproduce.py --out out/reproduce --trials 50 {{args}}

@@ -112,6 +112,18 @@ def test_justfile_paths_form_one_pipeline() -> None:
             assert words[1] in recipes, f"README names `just {words[1]}`, no such recipe"
 
 
+@pytest.mark.skipif(not Path(JUST).exists(), reason="no just")
+def test_readme_names_every_recipe_and_the_flag_first_pitfall_is_caught() -> None:
+    readme = (ROOT / "README.md").read_text()
+    for recipe in _just("--summary").stdout.split():
+        assert f"`{recipe}`" in readme, f"README does not name the recipe `{recipe}`"
+    # a flag where a recipe's named parameter goes is refused, not taken as the instrument
+    for recipe in ("eval-ivs", "eval-uncal", "view", "replay", "sweep"):
+        r = subprocess.run([JUST, "--justfile", str(ROOT / "justfile"), recipe, "--trials", "5"],
+                           capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+        assert r.returncode != 0 and "before the flags" in r.stderr, (recipe, r.stderr)
+
+
 # Files owned elsewhere that still cite documents outside the repository; empty it as they go.
 CITATIONS_PENDING: set[str] = set()  # files allowed to cite outside documents: none
 # Each word is spelled with a one-letter class so that this line does not match itself.
