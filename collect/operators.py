@@ -132,7 +132,7 @@ class ScriptedSupervisor:
     def review(self, scene: Scene, frames: int) -> Verdict:
         seen = float(np.linalg.norm(self._seen_error()))
         if seen > self.cfg.redo_above_mm:
-            log.info("supervisor redoes %s peg %d: ended %.1f mm off", scene.trial.subtask,
+            log.debug("supervisor redoes %s peg %d: ended %.1f mm off", scene.trial.subtask,
                      scene.trial.peg, seen)  # fmt: skip
             return Verdict.REDO
         return Verdict.ACCEPT

@@ -1138,7 +1138,7 @@ class DemoWriter:
     def discard_episode(self) -> None:
         """Drop the episode in flight; nothing reaches the store."""
         if self._episode_meta is not None:
-            log.info("discarded an episode of %d frames", len(self._frames))
+            log.debug("discarded an episode of %d frames", len(self._frames))
         self._episode_meta, self._frames = None, []
 
     def commit_episode(self) -> int:

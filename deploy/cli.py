@@ -281,7 +281,23 @@ def cmd_register(a: argparse.Namespace) -> int:
         )
     except ValueError as e:
         raise cc.UsageError(str(e)) from None
-    s = _registration_summary(register(cfg))
+    bar = None
+    if not a.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="register", unit="point")
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+    try:
+        s = _registration_summary(register(cfg, progress=progress))
+    finally:
+        if bar is not None:
+            bar.close()
     rows = [
         ("points / samples", f"{s['points']} / {s['samples']}"),
         ("robot->pixel rms", f"{s['rms_px']:.2f} px ({s['rms_mm']:.3f} mm)"),
@@ -434,6 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sim-camera", default=None, help="sim: camera profile name or TOML")
     g.add_argument("--sim-seed", type=int, default=0, help="sim: episode seed")
     add_hardware_args(g)
+    cc.add_no_progress(g)
     cc.add_json(g, "the fitted maps and residuals")
     g.set_defaults(func=cmd_register)
 

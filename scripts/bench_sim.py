@@ -52,16 +52,34 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    ap.add_argument("--json", default=None, help="also write the measurements here")
+    ap.add_argument(
+        "--json", default=None, metavar="PATH",
+        help="also write the measurements as JSON to PATH ('-' = stdout, instead of the table)",
+    )  # fmt: skip
     args = ap.parse_args()
     out = bench()
     out["trial_no_render"] = trial_ratio(None)
     out["trial_render_10fps"] = trial_ratio(10.0)
     out["trial_render_30fps"] = trial_ratio(30.0)
-    print(json.dumps(out, indent=2))
+    if args.json == "-":
+        print(json.dumps(out, indent=2))
+        return
+    print(table(out))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
+
+
+def table(out: dict) -> str:
+    """The measurements as two columns; the trials as "sim s / wall s = ratio"."""
+    rows = [(k, v) for k, v in out.items() if not k.startswith("trial_")]
+    for k, t in out.items():
+        if k.startswith("trial_"):
+            rows.append((k, f"{t['sim_s']:.1f} s simulated / {t['wall_s']:.2f} s wall = "
+                             f"{t['ratio']:.0f}x real time, {t['frames']} frames"))  # fmt: skip
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v:.4g}" if isinstance(v, float) else f"{k:<{w}}  {v}"
+                     for k, v in rows)  # fmt: skip
 
 
 if __name__ == "__main__":
