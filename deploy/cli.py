@@ -23,11 +23,13 @@ from pathlib import Path
 from deploy.core import conventions as cc
 from deploy.core.files import not_a_file
 from deploy.daemon import add_serve_args
+from deploy.policy.preprocess import PX_PER_MM
 from deploy.policy.servo import ServoConfig
 from deploy.rig.hardware import add_hardware_args
 from deploy.sweeps.cli import add_sweep_args
 from deploy.trials.eval import EvalConfig, EvalInterrupted, evaluate
 from deploy.trials.stats import format_rate
+from deploy.vision.tool_tip import ToolTipConfig
 
 PROG = "ivs-deploy"
 
@@ -334,6 +336,52 @@ def cmd_perceive(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tool_tip(a: argparse.Namespace) -> int:
+    """Run the full-frame tool-tip detector (the re-approach's) on a saved frame."""
+    import cv2
+    import numpy as np
+
+    from deploy.core.files import read_regular
+    from deploy.vision.tool_tip import locate_tool_tip
+
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
+    cfg = cc.usage_error(
+        lambda: ToolTipConfig(shaft_width_mm=a.shaft_width_mm, tip_offset_mm=a.tip_offset_mm)
+    )
+    if not (a.px_per_mm > 0 and np.isfinite(a.px_per_mm)):
+        raise cc.UsageError(f"--px-per-mm must be a positive number, got {a.px_per_mm}")
+    data = np.frombuffer(read_regular(a.image, limit=64 << 20, what="image"), np.uint8)
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{a.image}: not an image OpenCV can read (PNG, JPEG, ...)")
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    det = locate_tool_tip(rgb, a.px_per_mm, cfg)
+    r: dict = {"image": str(a.image), "found": det is not None, "px_per_mm": a.px_per_mm}
+    if det is not None:
+        r.update(tip_px=[float(v) for v in det.uv], axis=[float(v) for v in det.axis],
+                 area_px=int(det.area_px))  # fmt: skip
+    if a.out is not None:
+        if det is not None:
+            u, v = (int(round(x)) for x in det.uv)
+            end = det.uv + det.axis * 12 * a.px_per_mm
+            cv2.line(bgr, (u, v), (int(end[0]), int(end[1])), (0, 255, 255), 2)
+            cv2.circle(bgr, (u, v), max(4, int(a.px_per_mm)), (0, 0, 255), 2)
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(a.out), bgr):
+            raise OSError(f"--out {a.out}: could not write the overlay")
+        r["overlay"] = str(a.out)
+    rows = [("image", a.image), ("tool tip", "found" if det else "none in view (refused)")]
+    if det is not None:
+        rows += [("tip pixel", f"({det.uv[0]:.1f}, {det.uv[1]:.1f})"),
+                 ("axis to the base", f"({det.axis[0]:.2f}, {det.axis[1]:.2f})"),
+                 ("area", f"{det.area_px} px")]  # fmt: skip
+    if a.out is not None:
+        rows.append(("overlay", a.out))
+    cc.emit(r, a.json, cc.table(rows))
+    return 0
+
+
 def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", choices=["uncal", "ivs", "cal"], default="uncal", help="policy")
     p.add_argument("--instrument", default="A", help="profile name (A, B, C, ideal) or TOML path")
@@ -453,6 +501,27 @@ def build_parser() -> argparse.ArgumentParser:
     cc.add_no_progress(g)
     cc.add_json(g, "the fitted maps and residuals")
     g.set_defaults(func=cmd_register)
+
+    t = sub.add_parser(
+        "tool-tip", help="find the instrument's tip in a saved frame (the re-approach's detector)"
+    )
+    t.add_argument("image", help="a frame from your camera (PNG, JPEG, ...)")
+    t.add_argument(
+        "--px-per-mm", type=float, default=PX_PER_MM, help="the camera's scale at the board"
+    )
+    t.add_argument(
+        "--shaft-width-mm",
+        type=float,
+        default=ToolTipConfig.shaft_width_mm,
+        help="the shaft's diameter seen from above",
+    )
+    t.add_argument(
+        "--tip-offset-mm", type=float, default=ToolTipConfig.tip_offset_mm,
+        help="from the end of the full-width shaft section to the tip",
+    )  # fmt: skip
+    t.add_argument("--out", type=Path, default=None, help="draw the detection here (PNG)")
+    cc.add_json(t, "the detection")
+    t.set_defaults(func=cmd_tool_tip)
 
     v = sub.add_parser("perceive", help="localise pegs and blocks in one frame, draw an overlay")
     v.add_argument(

@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .camera_profile import load_camera_profile, shipped_camera_profiles
 from .distribution import DIST_DIR, load_distribution, write_draws
 from .profile import load_profile, shipped_profiles
 from .world import PegWorld, Pose
@@ -144,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", type=Path, default=None, metavar="PATH",
         help="also write the measurements as JSON to PATH ('-' = stdout, instead of the table)",
     )  # fmt: skip
-    add("profiles", "list the shipped instrument profiles and distributions")
+    add("profiles", "list the shipped instrument profiles, distributions and camera profiles")
     d = add("sample-profiles", "draw instruments from a distribution and write them as profiles")
     d.add_argument("distribution", help="shipped distribution name or TOML path (docs/WORLD.md)")
     d.add_argument("--n", type=int, default=20, help="how many instruments to draw")
@@ -176,6 +177,8 @@ def _dispatch(args: argparse.Namespace) -> None:
             print(f"{name:6s} {load_profile(name).description}")
         for path in sorted(DIST_DIR.glob("*.toml")):
             print(f"{path.stem:6s} (distribution) {load_distribution(path).description}")
+        for name in shipped_camera_profiles():
+            print(f"{name:6s} (camera) {load_camera_profile(name).description}")
     elif args.cmd == "sample-profiles":
         if args.n < 1:
             args._parser.error(f"--n must be >= 1, got {args.n}")  # a usage error: exit 2

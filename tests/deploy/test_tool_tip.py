@@ -71,3 +71,29 @@ def test_bad_input_is_refused() -> None:
         ToolTipConfig(sat_max=300)
     with pytest.raises(ValueError, match="full_fraction"):
         ToolTipConfig(full_fraction=1.5)
+
+
+def test_the_tool_tip_command_on_a_saved_frame(tmp_path, capsys) -> None:
+    import json
+
+    import cv2
+
+    from deploy.cli import main
+
+    rgb, truth = frame_with_tool(21, 45.0, 25.0, 0.3, True)
+    frame = tmp_path / "frame.png"
+    cv2.imwrite(str(frame), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    out, js = tmp_path / "overlay.png", tmp_path / "tip.json"
+    assert main(["tool-tip", str(frame), "--out", str(out), "--json", str(js)]) == 0
+    assert "tip pixel" in capsys.readouterr().out
+    r = json.loads(js.read_text())
+    assert r["found"] and np.linalg.norm(np.array(r["tip_px"]) - truth) < 3.5 * PX_PER_MM
+    drawn = cv2.imread(str(out))
+    assert drawn.shape == rgb.shape and (drawn != cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)).any()
+    empty = tmp_path / "empty.png"
+    cv2.imwrite(str(empty), np.zeros((544, 832, 3), np.uint8))
+    assert main(["tool-tip", str(empty), "--json", "-"]) == 0
+    assert json.loads(capsys.readouterr().out)["found"] is False
+    (tmp_path / "junk.png").write_bytes(b"not an image")
+    assert main(["tool-tip", str(tmp_path / "junk.png")]) == 1
+    assert "not an image" in capsys.readouterr().err
