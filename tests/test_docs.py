@@ -131,12 +131,18 @@ CITATION = re.compile(r"B[R]IEF|\bissue[ -]\d|the l[e]ad\b|l[e]ad's|share[d]/")
 
 
 def test_no_citations_of_documents_outside_the_repository() -> None:
-    tracked = subprocess.run(
+    r = subprocess.run(
         ["git", "ls-files", "*.py", "*.md", "justfile", "*.toml"],
-        capture_output=True, text=True, cwd=ROOT, check=True,
-    ).stdout.split()  # fmt: skip
-    if not tracked:
-        pytest.skip("not a git checkout")
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    tracked = r.stdout.split() if r.returncode == 0 else []
+    if not tracked:  # not a git checkout (an unpacked sdist): every such file but the venvs'
+        tracked = [
+            str(f.relative_to(ROOT)) for pattern in ("*.py", "*.md", "justfile", "*.toml")
+            for f in ROOT.rglob(pattern)
+            if not any(part.startswith(".") for part in f.relative_to(ROOT).parts)
+        ]  # fmt: skip
+    assert tracked
     bad = []
     for rel in tracked:
         if rel in CITATIONS_PENDING:

@@ -55,8 +55,13 @@ def test_scripted_collection_resumes_and_replays_identically(tmp_path: Path) -> 
     assert (ep.data["jaw_open"] == 0).all() and (r.episode(0).data["jaw_open"] == 1).all()
     np.testing.assert_allclose(np.diff(ep.data["t"])[:-1], 0.2, atol=1e-6)
     assert 3 <= ep.num_frames <= 30
-    # The supervisor ends near the goal: the last true tip is where the correction went.
+    # The supervisor ends near the goal: the true tip's last error against the grasp point or
+    # the peg (measured by the recorder against the simulator's truth) is small, and every
+    # demonstration would have succeeded; the tip moved to get there.
     assert np.linalg.norm(ep.data["sim_true_tip_xy"][-1] - ep.data["sim_true_tip_xy"][0]) > 0
+    for kind in ("pick", "place"):
+        sup = s["supervisor"][kind]
+        assert sup["end_error_p95_mm"] < 1.5 and sup["would_succeed"] == 1.0, (kind, sup)
     assert check_store(full).ok
 
     # Resuming a complete store records nothing.

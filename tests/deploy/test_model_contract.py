@@ -136,11 +136,20 @@ def test_model_path_kinds(tmp_path: Path, assets_dir: Path) -> None:
     assert read_model_file(link)[:2]  # a symlink to a regular file is fine
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")
-def test_unreadable_model(tmp_path: Path, assets_dir: Path) -> None:
+def test_unreadable_model(tmp_path: Path, assets_dir: Path, monkeypatch) -> None:
+    """Whoever runs the test (root reads a mode-0 file): the open fails as it does for a user
+    without read permission, and the error says so."""
     path = tmp_path / "m.onnx"
     shutil.copy(assets_dir / "regress_A_k4.onnx", path)
     path.chmod(0)
+    real_open = os.open
+
+    def no_permission(p, flags, *a, **k):
+        if Path(os.fsdecode(p)) == path:
+            raise PermissionError(13, "Permission denied", str(p))
+        return real_open(p, flags, *a, **k)
+
+    monkeypatch.setattr(os, "open", no_permission)
     with pytest.raises(ModelFileError, match="not readable"):
         OnnxEnsemble(path)
 

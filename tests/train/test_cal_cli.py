@@ -21,6 +21,8 @@ def test_fiducial_calibrate_eval(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     rep = json.loads(out[out.index("{") :])
     assert rep["samples"] == 60 and rep["val_error_after_mm"] > 0
+    # the fitted tip model explains part of the cable error it was fitted to, on held-out samples
+    assert rep["val_error_after_mm"] < 0.8 * rep["val_error_before_mm"], rep
     assert deploy.cli.main(["eval", "-q", "--policy", "cal", "--calibration", str(model),
                             "--trials", "1", "--workers", "1", "--no-progress",
                             "--json", str(js)]) == 0  # fmt: skip

@@ -4,6 +4,7 @@ autocast and gradient-scaler branches of a step (run on the CPU), the CPU alloca
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -136,6 +137,29 @@ def test_a_run_from_before_the_device_fields_resumes(store: Path, tmp_path: Path
     assert fit(cfg).complete
     with pytest.raises(ValueError, match=r"fields \['precision'\]"):
         fit(replace(cfg, precision="bf16"))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_keep_freed_memory_keeps_freed_blocks_for_reuse() -> None:
+    """What it is for: a large block freed and allocated again comes back without page faults
+    (it stayed in the heap) inside the block, and is mapped afresh (a fault a page) outside."""
+    import resource
+
+    n = 64 << 20
+
+    def faults() -> int:
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        x = torch.ones(n, dtype=torch.uint8)
+        del x
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+    faults()
+    outside = min(faults(), faults())
+    with keep_freed_memory():
+        faults()
+        inside = min(faults(), faults())
+    assert outside > (n >> 12) // 2, outside  # outside: about one fault per 4 KiB page
+    assert inside < outside // 10, (inside, outside)
 
 
 def test_keep_freed_memory_nests_and_large_blocks_still_work() -> None:
