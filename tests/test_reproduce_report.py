@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from pictures import picture
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))  # scripts run as `python scripts/X.py`: a flat folder
@@ -209,4 +210,4 @@ def test_plots_write_both_pngs(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     rr.plots(tmp_path, synthetic_res())
     for name in ("success.png", "corrections.png"):
-        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        picture(tmp_path / name)

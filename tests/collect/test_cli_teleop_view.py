@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from pictures import picture
 
 import collect.record
 from collect.cli import main
@@ -56,7 +57,8 @@ def test_view_draws_an_episode(store: Path, tmp_path: Path, suffix: str, capsys)
     out = tmp_path / f"sheet{suffix}"
     assert main(["view", str(store), "--episode", "-1", "--out", str(out), "--max-frames", "4",
                  "--tile-px", "64", "-q"]) == 0  # fmt: skip
-    assert out.stat().st_size > 0 and "pick peg 4" in capsys.readouterr().out
+    picture(out)
+    assert "pick peg 4" in capsys.readouterr().out
     assert main(["view", str(store), "--episode", "9", "--out", str(out)]) == 1
     assert "episode 9 out of range" in capsys.readouterr().err
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pictures import picture
 
 import sim2d
 from collect.cli import main
@@ -104,7 +105,7 @@ def test_keyboard_teleop_accept_redo_pause_quit(tmp_path: Path) -> None:
     xy = r.episode(0).data["encoder_xy"]
     assert xy[-1, 0] - xy[0, 0] == pytest.approx(-0.5 + 2.5, abs=0.02)
     assert xy[-1, 1] == pytest.approx(xy[0, 1], abs=0.02)
-    assert png.exists() and png.stat().st_size > 1000
+    picture(png)
     text = log_path.read_text()
     assert "progress 0/4" in text and "progress 2/4" in text and "paused" in text
 

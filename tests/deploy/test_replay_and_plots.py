@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from pictures import picture
 
 from deploy.cli import main
 from deploy.trials.stats import format_rate, wilson_interval
@@ -42,7 +43,7 @@ def test_eval_json_has_provenance_rows_and_plot(tmp_path: Path, assets_dir: Path
     assert row["seed"] == SEED and row["transfers_attempted"] == s["transfers_attempted"]
     assert s["failed_seeds"] == ([SEED] if row["failures"] else [])
     assert s["intervals"]["transfer"]["ci95_low"] <= s["transfer_success_rate"]
-    assert png.read_bytes()[:4] == b"\x89PNG"
+    picture(png)
 
     # replay re-runs exactly that trial and renders it
     frame, video = tmp_path / "f.png", tmp_path / "t.png"
@@ -52,12 +53,14 @@ def test_eval_json_has_provenance_rows_and_plot(tmp_path: Path, assets_dir: Path
     assert main(replay) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["row"] == row and r["frames"] > 10
-    assert frame.read_bytes()[:4] == b"\x89PNG" and video.exists()
+    picture(frame)
+    assert video.exists()
 
     # several cells side by side
     out = tmp_path / "cells.png"
     assert main(["plot", str(js), str(js), "--out", str(out)]) == 0
-    assert out.read_bytes()[:4] == b"\x89PNG"
+    two, one = picture(out), picture(png)
+    assert two.shape != one.shape or (two != one).any()  # two cells are drawn, not one
 
 
 def test_replay_refuses_an_unknown_video_type(tmp_path: Path, capsys) -> None:

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from pictures import picture
 
 pytest.importorskip("onnxruntime")
 
@@ -25,7 +26,7 @@ def test_termination_map_counts_and_picture(tmp_path: Path, assets_dir: Path) ->
     # within 2 mm of the grasp point the jaws always grasp, so no cell can be a false stop
     assert s["grasp_cells"] == 25 and s["false_stops"] == 0
     assert s["terminate"] == s["terminate_where_grasp"] <= 25
-    assert (out / "termination_map.png").stat().st_size > 1000
+    picture(out / "termination_map.png")
 
 
 def test_termination_map_refuses_bad_arguments(tmp_path: Path, assets_dir: Path) -> None:
