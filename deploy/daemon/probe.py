@@ -353,8 +353,9 @@ def send_probe(port: int, probe: Probe, timeout: float = 5.0, trickle_s: float =
 
 def judge(probe: Probe, raw: bytes) -> Outcome:
     status, headers, body = parse_reply(raw)
-    if not raw:
-        return Outcome(probe, None)
+    if not raw:  # a client that sent a request (or half of one) waited for an answer: none came
+        cut_off = probe.mode == "trickle"  # a trickler cut off without a word is what we want
+        return Outcome(probe, None, None if cut_off else "closed without a reply")
     if status is None:  # an HTTP/0.9-style answer is the body alone; it must still be JSON
         headers = {"content-type": "application/json"}
         body = raw

@@ -228,3 +228,12 @@ def test_token_abort_is_fast_under_500_slow_unauthenticated_clients() -> None:
         assert session.motions == []
     finally:
         d.close()
+
+
+def test_the_oracle_counts_a_connection_dropped_without_a_reply() -> None:
+    req = b"GET /health HTTP/1.1\r\n\r\n"
+    for mode in ("send", "half"):
+        assert judge(Probe("x", req, mode), b"").problem == "closed without a reply"
+    assert judge(Probe("x", req, "trickle"), b"").problem is None  # cut off: the point of it
+    ok = b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n\r\n{}"
+    assert judge(Probe("x", req), ok).problem is None
