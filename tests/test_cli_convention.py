@@ -55,11 +55,17 @@ def _parsers(p: argparse.ArgumentParser, name: str):
 @pytest.mark.parametrize("tool", TOOLS)
 def test_version_names_the_package(tool: str, capsys) -> None:
     assert _exit_code(TOOLS[tool][1], ["--version"]) == 0
-    out = capsys.readouterr().out
-    assert (
-        out.startswith(f"{tool} 0.")
-        and out.strip().split(" ", 1)[1] == (cli_common.version_string(tool).split(" ", 1)[1])
-    )
+    out = capsys.readouterr().out.strip()
+    from importlib import metadata
+
+    rev = subprocess.run(
+        ["git", "describe", "--always", "--dirty=+dirty", "--abbrev=7"],
+        cwd=Path(__file__).parent, capture_output=True, text=True,
+    )  # fmt: skip
+    want = f"{tool} {metadata.version('ivs')}"  # what the package says, not what printed it
+    if rev.returncode == 0 and rev.stdout.strip():
+        want += f" (git {rev.stdout.strip()})"
+    assert out == want, (out, want)
 
 
 @pytest.mark.parametrize("tool", TOOLS)
@@ -235,6 +241,8 @@ BAD_OUTPUTS = [
     ("ivs-sim", ["snapshot", "--out", "{dir}"], "--out"),
     ("ivs-deploy", ["plot", "{file}", "--out", "{dir}"], "--out"),
     ("ivs-deploy", ["sweep", "{file}", "--out", "{other}"], "--out"),
+    ("ivs-deploy", ["eval", "--trials", "1", "--json", "{dir}"], "--json"),
+    ("ivs-deploy", ["eval", "--trials", "1", "--plot", "{dir}"], "--plot"),
 ]
 
 
@@ -251,7 +259,8 @@ def test_bad_outputs_are_refused_before_any_work(
         raise AssertionError("the work started before the output was checked")
 
     for mod, name in [(train.export, "export"), (train.calibration, "fit_calibration"),
-                      (collect.fiducial, "record"), (train.fit, "fit")]:  # fmt: skip
+                      (collect.fiducial, "record"), (train.fit, "fit"),
+                      (deploy.cli, "evaluate")]:  # fmt: skip
         monkeypatch.setattr(mod, name, must_not_run)
     (tmp_path / "dir").mkdir()
     (tmp_path / "file").write_text("x\n")
