@@ -124,6 +124,22 @@ def test_readme_names_every_recipe_and_the_flag_first_pitfall_is_caught() -> Non
         assert r.returncode != 0 and "before the flags" in r.stderr, (recipe, r.stderr)
 
 
+def test_every_readme_picture_has_the_command_that_makes_it() -> None:
+    """Each picture README shows or links is written by a command README gives (its path, or
+    its folder, after --out or --frame), so a reader can make it again."""
+    readme = (ROOT / "README.md").read_text()
+    pictures = set(re.findall(r"\]\((docs/[^)\s]+\.(?:png|gif))\)", readme))
+    assert len(pictures) >= 5, pictures
+    written = set()
+    for m in re.finditer(r"--(?:out|frame)\s+([^\s`),;]+)", readme):
+        written.add(m.group(1).rstrip("/"))
+    for pic in sorted(pictures):
+        assert (ROOT / pic).is_file(), f"README shows {pic}, which is not in the repository"
+        assert pic in written or str(Path(pic).parent) in written, (
+            f"README shows {pic} but no command of it writes it (--out / --frame)"
+        )
+
+
 # Files owned elsewhere that still cite documents outside the repository; empty it as they go.
 CITATIONS_PENDING: set[str] = set()  # files allowed to cite outside documents: none
 # Each word is spelled with a one-letter class so that this line does not match itself.
