@@ -54,7 +54,7 @@ PROGRESS = True  # progress bars of every step (on stderr); --no-progress turns 
 
 
 def run(*cmd: str) -> None:
-    if not PROGRESS and cmd[1] in ("sim", "fit", "fiducial", "calibrate", "eval"):
+    if not PROGRESS and cmd[1] in ("sim", "fit", "export", "fiducial", "calibrate", "eval"):
         cmd = (*cmd, "--no-progress")
     log("+ " + " ".join(cmd))
     subprocess.run(cmd, check=True)

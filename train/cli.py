@@ -159,6 +159,7 @@ def _parser() -> argparse.ArgumentParser:
         help="export an unfinished run, or one with an untrained or unvalidated head (recorded"
         " in the model's metadata; deploy refuses to run an untrained head)",
     )
+    cc.add_no_progress(e)
     cc.add_json(e, "the export report")
 
     c = sub.add_parser("calibrate", help="fit the CAL baseline's tip model and export it")
@@ -258,6 +259,7 @@ def cmd_export(a: argparse.Namespace) -> int:
         kappa=a.kappa,
         uncertainty_quantile=None if a.no_uncertainty else a.uncertainty_quantile,
         allow_partial=a.allow_partial,
+        progress=not a.no_progress,
     )
     out = {
         "out": str(rep.path),

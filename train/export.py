@@ -266,6 +266,7 @@ def export(
     kappa: int | None = None,
     uncertainty_quantile: float | None = UNCERTAINTY_QUANTILE,
     allow_partial: bool = False,
+    progress: bool = False,
 ) -> ExportReport:
     """Export the run in ``run_dir`` to ``out`` (ONNX), after the parity checks.
 
@@ -274,6 +275,7 @@ def export(
     ``uncertainty_quantile`` fits the safety signal's thresholds at that quantile on the run's
     held-out episodes (it reads the run's demo store again); None writes no ``uncertainty``.
     A partial run (see the module docstring) raises `PartialRunError` unless ``allow_partial``.
+    ``progress`` shows a bar while the demo store is read again (a minute for 360 demonstrations).
     """
     if uncertainty_quantile is not None and not 0.0 < uncertainty_quantile < 1.0:
         raise ValueError(f"uncertainty_quantile must be in (0, 1), got {uncertainty_quantile}")
@@ -323,7 +325,9 @@ def export(
     if uncertainty_quantile is not None and untrained:
         log.warning("%s: no uncertainty block: the %s head never trained", run_dir, untrained)
     elif uncertainty_quantile is not None:
-        md["uncertainty"] = fit_run_uncertainty(run_dir, model, cfg, meta, uncertainty_quantile)
+        md["uncertainty"] = fit_run_uncertainty(
+            run_dir, model, cfg, meta, uncertainty_quantile, progress=progress
+        )
     proto = export_model(model, md)
     sample = load_file(str(run_dir / VAL_SAMPLE))
     image, subtask = sample["image"].numpy(), sample["subtask"].numpy()
@@ -340,7 +344,12 @@ def export(
 
 
 def fit_run_uncertainty(
-    run_dir: Path, model: Ensemble, cfg: Any, meta: dict[str, Any], quantile: float
+    run_dir: Path,
+    model: Ensemble,
+    cfg: Any,
+    meta: dict[str, Any],
+    quantile: float,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """The ``uncertainty`` metadata block (docs/CONTRACTS.md) fitted on the run's split: the
     held-out episodes of ``split.json`` for the thresholds, the members' episodes for the
@@ -351,7 +360,7 @@ def fit_run_uncertainty(
     split = json.loads(read_regular_text(split_path, what="run split"))
     data = load_demos(
         meta["config"]["data"], cfg.preprocess, cfg.lambda_mm, cfg.nu_mm, cfg.only_accepted,
-        progress=False, skip_bad=cfg.skip_bad_episodes,
+        progress=progress, skip_bad=cfg.skip_bad_episodes,
     )  # fmt: skip
     if data.fingerprint != meta["data_fingerprint"]:
         raise ExportError(
