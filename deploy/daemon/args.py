@@ -77,7 +77,11 @@ def add_serve_args(
         f"{default_on_uncertain('dvrk')} on the dVRK, {default_on_uncertain('sim')} in sim",
     )  # fmt: skip
     b = parser.add_argument_group("backend")
-    b.add_argument("--backend", choices=["sim", "dvrk"], default="sim", help="robot + camera")
+    b.add_argument(
+        "--backend", choices=["sim", "dvrk", "sim-dvrk"], default="sim",
+        help="robot + camera: sim2d, the dVRK, or sim-dvrk: a rehearsal of the dVRK path (adapter,"
+        " crtk, RGB-D, registration) on a fake arm wired to the simulator",
+    )  # fmt: skip
     b.add_argument("--instrument", default="A", help="sim: profile name or TOML path")
     b.add_argument("--sim-seed", type=int, default=0, help="sim: seed of the first scene")
     add_hardware_args(parser)

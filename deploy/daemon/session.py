@@ -38,6 +38,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -56,7 +57,7 @@ from deploy.vision.registration import load_registration
 log = logging.getLogger(__name__)
 
 
-BACKENDS = ("sim", "dvrk")
+BACKENDS = ("sim", "dvrk", "sim-dvrk")
 
 
 #: What a trial runs: the heads it needs.
@@ -106,7 +107,7 @@ class SessionConfig:
     threads: int = 1  # onnxruntime intra-op threads
     omega: float | None = None  # termination threshold override (None: the model's)
     kappa: int | None = None  # members that must agree override (None: the model's)
-    backend: str = "sim"  # "sim" (sim2d) or "dvrk"
+    backend: str = "sim"  # "sim" (sim2d), "dvrk", or "sim-dvrk" (the dVRK path on a fake arm)
     instrument: str = "A"  # sim: instrument profile name or TOML path
     sim_seed: int = 0  # sim: seed of the first scene
     realtime: bool = False  # sim: pace simulated time to the wall clock
@@ -536,6 +537,8 @@ def build_session(cfg: SessionConfig) -> RobotSession:
             servo_cfg=cfg.servo_config(),
             realtime=cfg.realtime,
         )
+    if cfg.backend == "sim-dvrk":
+        return sim_dvrk_session(cfg, policy)
     from deploy.core.clock import WallClock
     from deploy.rig.hardware import build_hardware
 
@@ -550,6 +553,32 @@ def build_session(cfg: SessionConfig) -> RobotSession:
     except BaseException:
         robot.disconnect()
         raise
+
+
+def sim_dvrk_session(cfg: SessionConfig, policy: Any) -> RobotSession:
+    """A rehearsal of a robot session without the robot: the dVRK adapter talking crtk to the
+    fake dVRK wired to the simulator (``deploy.rig.sim_dvrk``; its frame map 1.5 mm off, as a
+    touch-registered one is), an RGB-D camera, and a camera registration run first on it (a
+    4 x 3 grid, about a minute of simulated arm time); then the dVRK session on top, as on the
+    robot PC. Everything runs on simulated time."""
+    import tempfile
+
+    from deploy.rig.register import RegistrationConfig, register, sim_dvrk_rig_for
+    from deploy.rig.sim_dvrk import sim_dvrk_rig
+    from deploy.vision.rgbd import RgbdHeightCamera
+
+    rig = sim_dvrk_rig(cfg.instrument, seed=cfg.sim_seed, frame_error_mm=(1.5, -1.0), fiducial=True)
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "registration.toml"
+        reg_cfg = RegistrationConfig(
+            backend="dvrk", out=out, nx=4, ny=3, approaches=2, speed_mm_s=30.0
+        )
+        register(reg_cfg, rig=sim_dvrk_rig_for(rig))
+        reg = load_registration(out)
+    rig.world.renderer.fiducial = None  # the ball comes off the shaft before the trials
+    log.info("sim-dvrk: registered, rms %.3f mm (3-D %s)", reg.rms_mm, reg.rms_3d_mm)
+    camera = RgbdHeightCamera(rig.camera, reg.robot_to_px)
+    return dvrk_session(rig.robot, camera, rig.clock, policy, reg, cfg.servo_config())
 
 
 def dvrk_session(

@@ -214,3 +214,24 @@ def test_serve_reads_the_registration(setup) -> None:
     assert hw.registration == setup["path"]
     cam = load_camera_config(setup["path"])  # a registration file is a camera config too
     assert np.allclose(cam.affine, setup["reg"].robot_to_px)
+
+
+def test_serve_sim_dvrk_rehearses_the_robot_path(assets_dir) -> None:
+    """`ivs-deploy serve --backend sim-dvrk`: registration on the fake arm, then the dVRK session
+    (the same code as on the robot PC) runs a pick of a perceived block."""
+    import threading
+
+    from deploy.daemon.session import SessionConfig, build_session
+
+    t0 = time.perf_counter()
+    s = build_session(
+        SessionConfig(model=str(assets_dir / "regress_A_k4.onnx"), backend="sim-dvrk", sim_seed=7)
+    )
+    try:
+        assert s.status()["backend"] == "dvrk" and s.servo.cfg.on_uncertain == "hold"
+        assert s.servo.cfg.reapproach_mm == 0.0  # off on the dVRK path unless asked for
+        r = s.run_subtask(kind="pick", peg=None, block=0, abort=threading.Event())
+        assert r["status"] == "done" and r["success"], r
+    finally:
+        s.close()
+    assert time.perf_counter() - t0 < 120
