@@ -336,6 +336,40 @@ def cmd_perceive(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dvrk_config(a: argparse.Namespace) -> int:
+    """Solve the board's frame on the PSM from three touched corners; write the dVRK config."""
+    import dataclasses
+
+    from deploy.robot.board_frame import board_frame
+    from deploy.robot.dvrk_connection import DvrkConfig, dvrk_config_toml, load_dvrk_config
+
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
+    base = load_dvrk_config(a.base) if a.base else DvrkConfig()
+    f = cc.usage_error(lambda: board_frame(a.origin, a.along_x, a.along_y))
+    cfg = cc.usage_error(lambda: dataclasses.replace(base, origin_m=f.origin_m, axes=f.axes))
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(a.out).with_name(Path(a.out).name + ".tmp")
+    tmp.write_text(dvrk_config_toml(cfg))
+    load_dvrk_config(tmp)  # what is written reads back
+    tmp.replace(a.out)
+    r = {"out": str(a.out), **dataclasses.asdict(f),
+         "z_grasp_m": cfg.z_grasp_m, "z_travel_m": cfg.z_travel_m}  # fmt: skip
+    rows = [
+        ("origin_m", f"({f.origin_m[0]:.5f}, {f.origin_m[1]:.5f})"),
+        ("axes", f"(({f.axes[0][0]:.4f}, {f.axes[0][1]:.4f}), ({f.axes[1][0]:.4f}, "
+                 f"{f.axes[1][1]:.4f}))"),
+        ("edge lengths off", f"x {f.length_error_mm[0]:+.2f} mm, y {f.length_error_mm[1]:+.2f} mm"),
+        ("squareness off", f"{f.squareness_error_deg:+.2f} deg"),
+        ("board height", f"{f.board_z_m:.4f} m (the touches spread {f.height_spread_mm:.1f} mm)"),
+        ("z_grasp_m / z_travel_m", f"{cfg.z_grasp_m} / {cfg.z_travel_m} (from "
+                                   f"{a.base or 'the defaults'}: set them for your blocks)"),
+        ("written", a.out),
+    ]  # fmt: skip
+    cc.emit(r, a.json, cc.table(rows))
+    return 0
+
+
 def cmd_tool_tip(a: argparse.Namespace) -> int:
     """Run the full-frame tool-tip detector (the re-approach's) on a saved frame."""
     import cv2
@@ -501,6 +535,24 @@ def build_parser() -> argparse.ArgumentParser:
     cc.add_no_progress(g)
     cc.add_json(g, "the fitted maps and residuals")
     g.set_defaults(func=cmd_register)
+
+    d = sub.add_parser(
+        "dvrk-config", help="the board's frame on the PSM from three touched corners -> dVRK config"
+    )
+    for flag, what in (("--origin", "the board's origin corner"),
+                       ("--along-x", "the corner along the board's x edge (101.4 mm)"),
+                       ("--along-y", "the corner along the board's y edge (63.0 mm)")):  # fmt: skip
+        d.add_argument(
+            flag, type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+            help=f"PSM position (measured_cp, m) of the tool tip touching {what}",
+        )  # fmt: skip
+    d.add_argument(
+        "--base", default=None,
+        help="dVRK config TOML whose other fields are kept (unset: the defaults)",
+    )  # fmt: skip
+    d.add_argument("--out", type=Path, default=Path("psm.toml"), help="dVRK config TOML to write")
+    cc.add_json(d, "the frame and what the touches say of it")
+    d.set_defaults(func=cmd_dvrk_config)
 
     t = sub.add_parser(
         "tool-tip", help="find the instrument's tip in a saved frame (the re-approach's detector)"

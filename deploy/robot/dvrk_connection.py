@@ -242,6 +242,21 @@ def load_dvrk_config(path: str | Path) -> DvrkConfig:
     return dvrk_config_from_dict(d, where=str(p))
 
 
+def dvrk_config_toml(cfg: DvrkConfig) -> str:
+    """``cfg`` as the TOML file `load_dvrk_config` reads back to the same config."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (tuple, list)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(float(v)) if isinstance(v, float) else str(v)
+
+    return "".join(f"{f.name} = {value(getattr(cfg, f.name))}\n" for f in fields(cfg))
+
+
 def ros_version(mods: Any) -> int:
     """The ROS version crtk was built for (``crtk.ral.ros_version()``; 2 when it cannot say,
     as crtk does without ``ROS_VERSION``)."""
