@@ -370,6 +370,58 @@ def cmd_dvrk_config(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_camera_config(a: argparse.Namespace) -> int:
+    """Fit the camera's world->pixel affine from points clicked on a frame; write camera.toml."""
+    import csv
+    import io
+
+    import numpy as np
+
+    from deploy.core.files import read_regular_text
+    from deploy.vision.camera import fit_affine, load_camera_config
+
+    cc.check_out(a.out, "--out")
+    cc.check_out(a.json, "--json")
+    rows = []
+    text = read_regular_text(a.points, what="points file")
+    for n, row in enumerate(csv.reader(io.StringIO(text)), 1):
+        cells = [c.strip() for c in row if c.strip()]
+        if not cells or cells[0].startswith("#"):
+            continue
+        try:
+            vals = [float(c) for c in cells]
+        except ValueError:
+            if n == 1:
+                continue  # a header line
+            raise ValueError(f"{a.points}:{n}: expected x_mm, y_mm, u_px, v_px numbers") from None
+        if len(vals) != 4 or not all(np.isfinite(vals)):
+            raise ValueError(f"{a.points}:{n}: expected 4 finite numbers, got {cells}")
+        rows.append(vals)
+    if len(rows) < 4:
+        raise ValueError(f"{a.points}: {len(rows)} points; at least 4 (3 fit, 1 checks it)")
+    pts = np.array(rows)
+    affine = np.array(fit_affine(pts[:, :2], pts[:, 2:]))
+    if abs(np.linalg.det(affine[:, :2])) < 1e-6:
+        raise ValueError(f"{a.points}: the points are on a line; spread them over the board")
+    resid = pts[:, :2] @ affine[:, :2].T + affine[:, 2] - pts[:, 2:]
+    rms_px = float(np.sqrt((resid**2).sum(axis=1).mean()))
+    scale = float(np.sqrt(abs(np.linalg.det(affine[:, :2]))))  # px per mm
+    rows_toml = ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in affine)
+    toml = f"affine = [{rows_toml}]\n"
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(a.out).with_name(Path(a.out).name + ".tmp")
+    tmp.write_text(toml)
+    load_camera_config(tmp)  # what is written reads back
+    tmp.replace(a.out)
+    r = {"out": str(a.out), "points": len(pts), "affine": affine.tolist(), "rms_px": rms_px,
+         "rms_mm": rms_px / scale, "px_per_mm": scale}  # fmt: skip
+    rows_out = [("points", len(pts)), ("px per mm", scale),
+                ("residual rms", f"{rms_px:.2f} px ({rms_px / scale:.3f} mm)"),
+                ("written", a.out)]  # fmt: skip
+    cc.emit(r, a.json, cc.table(rows_out))
+    return 0
+
+
 def cmd_tool_tip(a: argparse.Namespace) -> int:
     """Run the full-frame tool-tip detector (the re-approach's) on a saved frame."""
     import cv2
@@ -553,6 +605,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=Path("psm.toml"), help="dVRK config TOML to write")
     cc.add_json(d, "the frame and what the touches say of it")
     d.set_defaults(func=cmd_dvrk_config)
+
+    k = sub.add_parser(
+        "camera-config", help="fit the camera's world->pixel affine from clicked points"
+    )
+    k.add_argument(
+        "points", help="CSV of x_mm, y_mm, u_px, v_px: board points and where a frame shows them"
+    )
+    k.add_argument("--out", type=Path, default=Path("camera.toml"), help="camera config to write")
+    cc.add_json(k, "the fit and its residual")
+    k.set_defaults(func=cmd_camera_config)
 
     t = sub.add_parser(
         "tool-tip", help="find the instrument's tip in a saved frame (the re-approach's detector)"
