@@ -86,8 +86,7 @@ def main() -> int:
                 str(args.seed),
                 "--json",
                 str(js),
-                "--no-progress",
-                "-q",
+                "-q",  # logs off; the trials' progress bar stays (six evals take minutes)
             ]
             if policy == "ivs":
                 cmd += ["--model", str(model)]
