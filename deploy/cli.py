@@ -475,12 +475,7 @@ def _policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--ensemble-size", type=int, default=None, help="use the first K members (unset: all)"
     )
-    p.add_argument(
-        "--omega", type=float, default=None, help="termination threshold (unset: the model's)"
-    )
-    p.add_argument(
-        "--kappa", type=int, default=None, help="members that must agree (unset: the model's)"
-    )
+    cc.add_termination_overrides(p)
     p.add_argument(
         "--confirm-ticks", type=int, default=None, metavar="N",
         help="a termination vote must hold on N frames in a row (default 1, the paper's rule; "

@@ -138,6 +138,17 @@ def add_json(p: argparse.ArgumentParser, what: str = "the result") -> None:
     )  # fmt: skip
 
 
+def add_termination_overrides(p: Any) -> None:
+    """``--omega`` / ``--kappa``: the ensemble's termination rule for this run (eval, replay,
+    serve); unset, the model file's own (its metadata)."""
+    p.add_argument(
+        "--omega", type=float, default=None, help="termination threshold (unset: the model's)"
+    )
+    p.add_argument(
+        "--kappa", type=int, default=None, help="members that must agree (unset: the model's)"
+    )
+
+
 def add_no_progress(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
 

@@ -59,12 +59,7 @@ def add_serve_args(
         "--ensemble-size", type=int, default=None, help="use the first K members (None: all)"
     )
     m.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
-    m.add_argument(
-        "--omega", type=float, default=None, help="termination threshold (None: the model's)"
-    )
-    m.add_argument(
-        "--kappa", type=int, default=None, help="members that must agree (None: the model's)"
-    )
+    cc.add_termination_overrides(m)
     m.add_argument(
         "--reapproach", type=float, default=None, metavar="MM",
         help="re-approach gate of pick corrections (docs/DEPLOY.md, 'Re-approach'; 0: off). "
