@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from deploy.core.files import replace_into
 
 FORMAT = "ivs-calibration"
 VERSION = 1
@@ -87,7 +88,7 @@ def save(data: dict[str, np.ndarray], path: str | Path) -> Path:
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp.npz")
     np.savez_compressed(tmp, **data)
-    os.replace(tmp, p)
+    replace_into(tmp, p)
     return p
 
 

@@ -32,6 +32,7 @@ from typing import Any, Protocol, TextIO
 import numpy as np
 
 from collect.protocol import Event, Scene, Verdict
+from deploy.core.files import replace_into
 
 log = logging.getLogger(__name__)
 
@@ -242,7 +243,7 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
 
     tmp = path.with_name(f".{path.name}.tmp.png")
     cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[..., ::-1]))
-    os.replace(tmp, path)
+    replace_into(tmp, path)
 
 
 class KeyboardTeleop:

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from deploy.core import conventions as cc
-from deploy.core.files import not_a_file
+from deploy.core.files import not_a_file, replace_into
 from deploy.daemon import add_serve_args
 from deploy.policy.preprocess import PX_PER_MM
 from deploy.policy.servo import ServoConfig
@@ -352,7 +352,7 @@ def cmd_dvrk_config(a: argparse.Namespace) -> int:
     tmp = Path(a.out).with_name(Path(a.out).name + ".tmp")
     tmp.write_text(dvrk_config_toml(cfg))
     load_dvrk_config(tmp)  # what is written reads back
-    tmp.replace(a.out)
+    replace_into(tmp, a.out)
     r = {"out": str(a.out), **dataclasses.asdict(f),
          "z_grasp_m": cfg.z_grasp_m, "z_travel_m": cfg.z_travel_m}  # fmt: skip
     rows = [
@@ -412,7 +412,7 @@ def cmd_camera_config(a: argparse.Namespace) -> int:
     tmp = Path(a.out).with_name(Path(a.out).name + ".tmp")
     tmp.write_text(toml)
     load_camera_config(tmp)  # what is written reads back
-    tmp.replace(a.out)
+    replace_into(tmp, a.out)
     r = {"out": str(a.out), "points": len(pts), "affine": affine.tolist(), "rms_px": rms_px,
          "rms_mm": rms_px / scale, "px_per_mm": scale}  # fmt: skip
     rows_out = [("points", len(pts)), ("px per mm", scale),

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from deploy.core.files import replace_into
 from deploy.policy.cal import FORMAT, FORMAT_VERSION
 
 log = logging.getLogger(__name__)
@@ -171,5 +171,5 @@ def export_calibration(net: CalNet, cfg: CalFitConfig, data_meta: dict, report: 
     entry = model.metadata_props.add()
     entry.key, entry.value = "ivs_cal", json.dumps(meta)
     onnx.save(model, str(tmp))
-    os.replace(tmp, out)
+    replace_into(tmp, out)
     return out

@@ -29,6 +29,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from deploy.core.files import replace_into
+
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 EXIT_INTERRUPTED = 130  # Ctrl-C: 128 + SIGINT, as a shell reports it
 
@@ -223,13 +225,14 @@ def check_out(path: str | Path | None, flag: str) -> None:
 
 
 def write_json(result: Any, path: str | Path) -> None:
-    """Write JSON atomically (temp file + rename); the folder is created."""
+    """Write JSON atomically (temp file + rename; the folder is created); a device or FIFO
+    named as the path (``/dev/null``) is written through, never replaced (`replace_into`)."""
     p = Path(path)
     check_out(p, "--json")
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(p.suffix + ".tmp")
     tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
-    os.replace(tmp, p)
+    replace_into(tmp, p)
 
 
 def human(v: Any) -> str:

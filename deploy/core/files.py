@@ -97,3 +97,28 @@ def read_regular_text(path: str | Path, limit: int = MAX_CONFIG_BYTES, what: str
         return data.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ValueError(f"{path}: the {what} is not UTF-8 text (byte {e.start})") from None
+
+
+def replace_into(tmp: str | Path, dest: str | Path) -> None:
+    """Put the finished temporary file ``tmp`` at ``dest``: by an atomic rename, unless ``dest``
+    is a character device or a FIFO a user named (``--json /dev/null``, ``/dev/stdout``, a pipe),
+    which is written through instead, since a rename would put a regular file in its place (as
+    root, even over ``/dev/null``). A block device, socket or directory at ``dest`` is refused
+    (`NotARegularFile`, naming it); ``tmp`` is removed either way."""
+    tmp, dest = Path(tmp), Path(dest)
+    try:
+        try:
+            mode = os.stat(dest).st_mode
+        except FileNotFoundError:
+            os.replace(tmp, dest)
+            return
+        if stat.S_ISREG(mode):
+            os.replace(tmp, dest)
+        elif stat.S_ISCHR(mode) or stat.S_ISFIFO(mode):
+            with open(tmp, "rb") as src, open(dest, "wb") as out:
+                while chunk := src.read(1 << 20):
+                    out.write(chunk)
+        else:
+            raise NotARegularFile(errno.EINVAL, f"{dest}: is {file_kind(mode)}; not written there")
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from deploy.core.compat import tomllib
-from deploy.core.files import read_regular_text
+from deploy.core.files import read_regular_text, replace_into
 
 VERSION = 1
 
@@ -86,7 +86,7 @@ def write_registration(reg: Registration, path: str | Path) -> Path:
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text(registration_toml(reg))
-    tmp.replace(p)
+    replace_into(tmp, p)
     return p
 
 

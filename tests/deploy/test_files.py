@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import threading
 from pathlib import Path
 
@@ -85,3 +86,47 @@ def test_eval_digests_only_regular_files(tmp_path: Path) -> None:
         file_digest(fifo)
     with pytest.raises(NotARegularFile, match="character device"):
         file_digest("/dev/zero")
+
+
+def test_replace_into_writes_through_a_fifo_and_replaces_a_file(tmp_path: Path) -> None:
+    import threading
+
+    from deploy.core.files import replace_into
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    tmp = tmp_path / "a.tmp"
+    tmp.write_bytes(b'{"ok": true}\n')
+    replace_into(tmp, fifo)
+    reader.join(5)
+    assert got == [b'{"ok": true}\n'] and stat.S_ISFIFO(os.stat(fifo).st_mode) and not tmp.exists()
+    plain = tmp_path / "out.json"
+    plain.write_text("old")
+    tmp.write_text("new")
+    replace_into(tmp, plain)
+    assert plain.read_text() == "new" and not tmp.exists()
+    tmp.write_text("x")
+    with pytest.raises(NotARegularFile, match="a directory"):
+        replace_into(tmp, tmp_path)
+    assert not tmp.exists()
+
+
+def test_json_to_dev_null_never_replaces_it(tmp_path: Path, monkeypatch) -> None:
+    """`--json /dev/null` must write through the device: a rename would put a regular file in
+    its place (as root, CI's user, it would). The rename is forbidden here, so a regression fails
+    this test instead of breaking the machine's /dev/null."""
+    from deploy.core import conventions as cc
+
+    real = os.replace
+
+    def guarded(src, dst, *a, **k):
+        assert str(dst) != os.devnull, "renamed a file over /dev/null"
+        return real(src, dst, *a, **k)
+
+    monkeypatch.setattr(os, "replace", guarded)
+    cc.write_json({"ok": True}, os.devnull)
+    assert stat.S_ISCHR(os.stat(os.devnull).st_mode)
+    assert not list(Path("/dev").glob("null.tmp*"))
