@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from deploy.core import conventions as cc
@@ -336,6 +337,21 @@ def cmd_perceive(a: argparse.Namespace) -> int:
     return 0
 
 
+def _write_read_back(path: str | Path, text: str, load: Callable[[Path], object]) -> None:
+    """Write ``text`` to ``path`` through a temporary file that ``load`` must read back first:
+    a file that would not load never replaces what is there, and leaves nothing behind."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    try:
+        tmp.write_text(text)
+        load(tmp)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    replace_into(tmp, p)
+
+
 def cmd_dvrk_config(a: argparse.Namespace) -> int:
     """Solve the board's frame on the PSM from three touched corners; write the dVRK config."""
     import dataclasses
@@ -348,11 +364,7 @@ def cmd_dvrk_config(a: argparse.Namespace) -> int:
     base = load_dvrk_config(a.base) if a.base else DvrkConfig()
     f = cc.usage_error(lambda: board_frame(a.origin, a.along_x, a.along_y))
     cfg = cc.usage_error(lambda: dataclasses.replace(base, origin_m=f.origin_m, axes=f.axes))
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(a.out).with_name(Path(a.out).name + ".tmp")
-    tmp.write_text(dvrk_config_toml(cfg))
-    load_dvrk_config(tmp)  # what is written reads back
-    replace_into(tmp, a.out)
+    _write_read_back(a.out, dvrk_config_toml(cfg), load_dvrk_config)
     r = {"out": str(a.out), **dataclasses.asdict(f),
          "z_grasp_m": cfg.z_grasp_m, "z_travel_m": cfg.z_travel_m}  # fmt: skip
     rows = [
@@ -408,11 +420,7 @@ def cmd_camera_config(a: argparse.Namespace) -> int:
     scale = float(np.sqrt(abs(np.linalg.det(affine[:, :2]))))  # px per mm
     rows_toml = ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in affine)
     toml = f"affine = [{rows_toml}]\n"
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(a.out).with_name(Path(a.out).name + ".tmp")
-    tmp.write_text(toml)
-    load_camera_config(tmp)  # what is written reads back
-    replace_into(tmp, a.out)
+    _write_read_back(a.out, toml, load_camera_config)
     r = {"out": str(a.out), "points": len(pts), "affine": affine.tolist(), "rms_px": rms_px,
          "rms_mm": rms_px / scale, "px_per_mm": scale}  # fmt: skip
     rows_out = [("points", len(pts)), ("px per mm", scale),

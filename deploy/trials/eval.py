@@ -145,15 +145,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> tuple[dict, list[TrialRe
                     if bar:
                         bar.update()
     except KeyboardInterrupt:  # the pool is terminated on the way out of its block
-        if bar:
-            bar.close()
         if not results:
             raise
         summary = summarize_cell(cfg, results, time.perf_counter() - t0, prov)
         summary["interrupted"] = {"trials_done": len(results), "trials_asked": cfg.trials}
         raise EvalInterrupted(summary, [r[0] for r in results], cfg.trials) from None
-    if bar:
-        bar.close()
+    finally:
+        if bar:
+            bar.close()
     summary = summarize_cell(cfg, results, time.perf_counter() - t0, prov)
     return summary, [r[0] for r in results]
 
@@ -340,23 +339,12 @@ def correction_stats(trials: list[TrialResult]) -> dict:
     time limit (``timeout``) or ended converged without a vote (``settled``), and how many began
     with a re-approach (``reapproached``: the tip seen too far from the setpoint)."""
     out: dict = {}
-    cycles = [
-        s.correction["cycle_p50_ms"]
-        for t in trials
-        for tr in t.transfers
-        for s in tr.subtasks
-        if s.correction and s.correction.get("cycle_p50_ms")
-    ]
+    done = [s for t in trials for tr in t.transfers for s in tr.subtasks if s.correction]
+    cycles = [s.correction["cycle_p50_ms"] for s in done if s.correction.get("cycle_p50_ms")]
     if cycles:
         # 1 / wall time of one capture-preprocess-infer-command cycle (median over corrections).
         out["update_hz_max"] = 1e3 / float(np.median(cycles))
-    lat = [
-        s.correction
-        for t in trials
-        for tr in t.transfers
-        for s in tr.subtasks
-        if s.correction and s.correction.get("latency_n")
-    ]
+    lat = [s.correction for s in done if s.correction.get("latency_n")]
     if lat:
         # capture-to-command on the loop clock: the median correction's p50, the worst p99 and max
         out["capture_to_command"] = {
@@ -367,13 +355,7 @@ def correction_stats(trials: list[TrialResult]) -> dict:
             "max_ms": float(max(c["latency_max_ms"] for c in lat)),
         }
     for kind in ("pick", "place"):
-        cs = [
-            s.correction
-            for t in trials
-            for tr in t.transfers
-            for s in tr.subtasks
-            if s.kind == kind and s.correction
-        ]
+        cs = [s.correction for s in done if s.kind == kind]
         if not cs:
             continue
         out[kind] = {
